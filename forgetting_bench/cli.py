@@ -327,7 +327,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_mdp(args: argparse.Namespace) -> int:
-    from forgetting_bench.experiment.rundir import to_json
+    from forgetting_bench.storage import to_json
     from forgetting_bench.testbeds.two_state_mdp import MDPConfig, run_mdp
 
     result = run_mdp(_config_from_args(MDPConfig, args), seed=0)
@@ -342,7 +342,7 @@ def _cmd_mdp(args: argparse.Namespace) -> int:
 def _cmd_apple(args: argparse.Namespace) -> int:
     from forgetting_bench.agents.reinforce import AppleConfig, summarise_seeds
     from forgetting_bench.config import to_dict
-    from forgetting_bench.experiment.rundir import to_json
+    from forgetting_bench.storage import to_json
 
     config = _config_from_args(AppleConfig, args)
     summary = summarise_seeds(config, range(args.seeds), pretrain=args.method == "finetune")

@@ -23,7 +23,8 @@ from typing import Any
 import pandas as pd
 from stable_baselines3.common.logger import KVWriter, Logger, TensorBoardOutputFormat
 
-from forgetting_bench.experiment.rundir import atomic_write_json, atomic_write_text, now
+from forgetting_bench.experiment.rundir import now
+from forgetting_bench.storage import atomic_write_json, atomic_write_text
 
 COMPLETE = "COMPLETE"
 

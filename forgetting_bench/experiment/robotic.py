@@ -47,15 +47,11 @@ from forgetting_bench.agents.sac import RegularisedSAC
 from forgetting_bench.config import require
 from forgetting_bench.experiment.checkpoints import Checkpoints, make_logger, truncate_log
 from forgetting_bench.experiment.result import RunResult
-from forgetting_bench.experiment.rundir import (
-    CHECKPOINTS,
-    SB3_LOG,
-    atomic_write_text,
-    write_progress,
-)
+from forgetting_bench.experiment.rundir import CHECKPOINTS, SB3_LOG, write_progress
 from forgetting_bench.metrics.forgetting import forgetting
 from forgetting_bench.metrics.probes import cka_per_layer, expert_log_likelihood, kl_from_prior
 from forgetting_bench.regularisers import EWC, L2, BehaviouralCloning, KLToPrior
+from forgetting_bench.storage import atomic_write_text
 from forgetting_bench.testbeds.check import run_episode
 from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
 from forgetting_bench.testbeds.sequences import load_sequence

@@ -29,24 +29,27 @@ import contextlib
 import fcntl
 import functools
 import json
-import math
-import os
 import platform
 import shutil
 import subprocess
 import sys
-import tempfile
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from forgetting_bench.errors import ForgettingBenchError, RunDirectoryError
 from forgetting_bench.experiment.result import RunResult
+from forgetting_bench.storage import (
+    atomic_write_arrays,
+    atomic_write_json,
+    atomic_write_text,
+    to_json,
+)
 
 CELLS = "cells"
 MATRIX = "matrix.json"
@@ -65,53 +68,6 @@ _PACKAGES = ("forgetting-bench", "numpy", "scipy", "pandas", "torch", "gymnasium
 
 class CellLockedError(ForgettingBenchError):
     """The cell is being run by another process."""
-
-
-def _atomic_write(path: Path, mode: str, write: Callable[[IO], object]) -> None:
-    """Write with ``write(handle)`` to a temporary file beside ``path``, then rename it into
-    place: readers see either the old file or the whole new one."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, mode, encoding=None if "b" in mode else "utf-8") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically."""
-    _atomic_write(path, "w", lambda handle: handle.write(text))
-
-
-def to_json(data: Any, indent: int | None = None) -> str:
-    """Strict JSON: numpy scalars become numbers, and NaN or ±inf become ``null`` (standard JSON
-    has no spelling for them; each summary key documents what its null means)."""
-    return json.dumps(_json_ready(data), indent=indent, sort_keys=True, allow_nan=False)
-
-
-def _json_ready(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_ready(v) for v in value]
-    if hasattr(value, "item") and not isinstance(value, str):  # numpy scalars
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def atomic_write_json(path: Path, data: Any) -> None:
-    atomic_write_text(path, to_json(data, indent=2) + "\n")
-
-
-def atomic_write_arrays(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    """``np.savez_compressed`` to ``path``, atomically."""
-    _atomic_write(path, "wb", lambda handle: np.savez_compressed(handle, **arrays))
 
 
 def write_progress(run_dir: Path, **progress: Any) -> None:

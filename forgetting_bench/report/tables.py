@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from forgetting_bench.experiment.rundir import atomic_write_text
+from forgetting_bench.storage import atomic_write_text
 
 
 def format_interval(mean: float, low: float, high: float, digits: int = 2) -> str:

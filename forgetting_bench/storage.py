@@ -1,0 +1,140 @@
+"""Files that are whole or absent: atomic writes, checksummed directories and file locks.
+
+The lowest layer of what the project writes to disk; run directories, training checkpoints and
+the pre-trained artefact cache are built on it.
+
+- :func:`atomic_write_text` (``_json``, ``_arrays``): write to a temporary name beside the target,
+  fsync, rename into place: a reader sees the old file or the whole new one.
+- :func:`manifest` and :func:`verify`: the size and SHA-256 of every file of a directory, so a
+  completion marker can vouch for exactly those bytes and a torn or altered file is detected.
+- :func:`file_lock`: an ``flock`` held while a ``with`` block runs (one process at a time).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable, Collection, Iterator, Mapping
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+
+def _atomic_write(path: Path, mode: str, write: Callable[[IO], object]) -> None:
+    """Write with ``write(handle)`` to a temporary file beside ``path``, then rename it into
+    place: readers see either the old file or the whole new one."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode, encoding=None if "b" in mode else "utf-8") as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically."""
+    _atomic_write(Path(path), "w", lambda handle: handle.write(text))
+
+
+def to_json(data: Any, indent: int | None = None) -> str:
+    """Strict JSON: numpy scalars become numbers, and NaN or ±inf become ``null`` (standard JSON
+    has no spelling for them; each summary key documents what its null means)."""
+    return json.dumps(_json_ready(data), indent=indent, sort_keys=True, allow_nan=False)
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(v) for v in value]
+    if hasattr(value, "item") and not isinstance(value, str):  # numpy scalars
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def atomic_write_json(path: Path, data: Any) -> None:
+    """``data`` as indented strict JSON (:func:`to_json`) to ``path``, atomically."""
+    atomic_write_text(path, to_json(data, indent=2) + "\n")
+
+
+def atomic_write_arrays(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """``np.savez_compressed`` to ``path``, atomically."""
+    _atomic_write(Path(path), "wb", lambda handle: np.savez_compressed(handle, **arrays))
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """The hex SHA-256 of the file at ``path``."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+Manifest = dict[str, dict[str, Any]]
+"""``{relative path: {"bytes": int, "sha256": str}}`` of the files of a directory."""
+
+
+def manifest(directory: Path, exclude: Collection[str] = ()) -> Manifest:
+    """The size and SHA-256 of every file under ``directory`` (recursively, by POSIX path
+    relative to it), except the relative paths in ``exclude`` (e.g. the marker that will hold
+    the manifest)."""
+    directory = Path(directory)
+    files = sorted(p for p in directory.rglob("*") if p.is_file())
+    entries: Manifest = {}
+    for path in files:
+        name = path.relative_to(directory).as_posix()
+        if name not in exclude:
+            entries[name] = {"bytes": path.stat().st_size, "sha256": sha256_file(path)}
+    return entries
+
+
+def verify(directory: Path, expected: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """What is wrong with ``directory`` against the manifest ``expected``: one line per missing
+    file, wrong size or wrong checksum (empty if every listed file is whole). Files that the
+    manifest does not list are not checked."""
+    directory = Path(directory)
+    problems = []
+    for name, entry in expected.items():
+        path = directory / name
+        try:
+            size = path.stat().st_size
+        except OSError:
+            problems.append(f"{name}: missing")
+            continue
+        if size != entry.get("bytes"):
+            problems.append(f"{name}: {size} bytes, {entry.get('bytes')} expected")
+        elif sha256_file(path) != entry.get("sha256"):
+            problems.append(f"{name}: checksum differs")
+    return problems
+
+
+@contextlib.contextmanager
+def file_lock(path: Path, blocking: bool = True) -> Iterator[bool]:
+    """Hold an exclusive ``flock`` on ``path`` (created if missing) while the ``with`` block
+    runs. Yields True once held; with ``blocking=False`` yields False at once if another process
+    holds it (the block then runs without the lock and must not write)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
