@@ -9,7 +9,8 @@
 ``metrics.csv``     tidy metrics: one row per evaluation point, first column ``step``
 ``summary.json``    headline numbers of the run
 ``arrays.npz``      per-state data of the probes, for testbeds that record it (robotic)
-``COMPLETE``        completion marker (``finished_at``, ``wall_seconds``), written last
+``COMPLETE``        completion marker (``finished_at``, ``wall_seconds``, ``files``: the size and
+                    SHA-256 of each file above), written last
 ``error.txt``       the traceback, only when the run failed
 ``sb3/``            SB3's logger output (``progress.csv``, TensorBoard files), robotic runs
 ``progress.json``   while running: the latest ``step``, ``steps`` and success (resumable runs)
@@ -17,9 +18,10 @@
 ==================  =======================================================================
 
 Every file is written to a temporary name and renamed into place, so a file is either absent or
-whole; a cell counts as complete only when ``COMPLETE`` exists. An incomplete cell is cleared and
-redone, unless it holds ``checkpoints/`` and the same cell's ``config.json``: then the method
-resumes from its checkpoint (``run.json`` lists each ``resumed`` attempt). ``RESULTS/matrix.json``
+whole; a cell counts as complete only when ``COMPLETE`` exists and every file it lists has its
+recorded size and checksum (a cell marked complete whose files do not match is *damaged*). An
+incomplete cell is cleared and redone, unless it holds ``checkpoints/`` and the same cell's
+``config.json``: then the method resumes from its checkpoint (``run.json`` lists each ``resumed`` attempt). ``RESULTS/matrix.json``
 lists every cell ever asked of the results directory, so a report can say which are missing.
 """
 
@@ -44,11 +46,14 @@ import pandas as pd
 
 from forgetting_bench.errors import ForgettingBenchError, RunDirectoryError
 from forgetting_bench.experiment.result import RunResult
+from forgetting_bench.provenance import code_fingerprint
 from forgetting_bench.storage import (
     atomic_write_arrays,
     atomic_write_json,
     atomic_write_text,
+    manifest,
     to_json,
+    verify,
 )
 
 CELLS = "cells"
@@ -103,7 +108,8 @@ def git_commit(path: Path) -> str | None:
 
 @functools.cache
 def system_info() -> dict[str, Any]:
-    """Python, platform, versions of the packages that shape the numbers, and the git commit.
+    """Python, platform, versions of the packages that shape the numbers, the git commit and
+    the fingerprint of the package's code (:func:`~forgetting_bench.provenance.code_fingerprint`).
 
     Taken once per process, at its first cell: a worker keeps the code it imported, so later
     edits of the source tree must not be credited to its later cells. (Do not mutate.)"""
@@ -118,6 +124,7 @@ def system_info() -> dict[str, Any]:
         "platform": platform.platform(),
         "packages": versions,
         "git_commit": git_commit(Path(__file__).resolve().parent),
+        "code": code_fingerprint(),
     }
 
 
@@ -129,8 +136,30 @@ class RunDirectory:
         self.run_id = run_id
 
     @property
-    def complete(self) -> bool:
+    def marked_complete(self) -> bool:
+        """Whether the completion marker exists (whether or not the files it vouches for are
+        whole: see :meth:`damage`)."""
         return (self.path / COMPLETE).is_file()
+
+    @property
+    def complete(self) -> bool:
+        """The cell finished and every file its ``COMPLETE`` vouches for is whole."""
+        return self.marked_complete and not self.damage()
+
+    def damage(self) -> list[str]:
+        """What is wrong with a cell marked complete: one line per missing, resized or altered
+        file of the manifest in ``COMPLETE``, or why the marker itself cannot be read; empty for
+        a whole cell (and for one not marked complete, which :attr:`marked_complete` tells)."""
+        if not self.marked_complete:
+            return []
+        try:
+            marker = self._json(COMPLETE)
+        except RunDirectoryError as error:
+            return [str(error)]
+        files = marker.get("files") if isinstance(marker, dict) else None
+        if not isinstance(files, dict) or not files:
+            return [f"{COMPLETE} lists no files (written by an older version, or not by `run`)"]
+        return verify(self.path, files)
 
     @property
     def failed(self) -> bool:
@@ -183,8 +212,11 @@ class RunDirectory:
         atomic_write_json(self.path / SUMMARY, result.summary)
         if result.arrays:
             atomic_write_arrays(self.path / ARRAYS, result.arrays)
+        vouched = [n for n in (CONFIG, RUN, METRICS, SUMMARY, ARRAYS) if (self.path / n).is_file()]
+        files = {n: e for n, e in manifest(self.path).items() if n in vouched}
         atomic_write_json(
-            self.path / COMPLETE, {"finished_at": now(), "wall_seconds": round(wall_seconds, 3)}
+            self.path / COMPLETE,
+            {"finished_at": now(), "wall_seconds": round(wall_seconds, 3), "files": files},
         )
         shutil.rmtree(self.path / CHECKPOINTS, ignore_errors=True)
         (self.path / PROGRESS).unlink(missing_ok=True)
