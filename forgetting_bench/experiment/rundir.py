@@ -21,8 +21,9 @@ Every file is written to a temporary name and renamed into place, so a file is e
 whole; a cell counts as complete only when ``COMPLETE`` exists and every file it lists has its
 recorded size and checksum (a cell marked complete whose files do not match is *damaged*). An
 incomplete cell is cleared and redone, unless it holds ``checkpoints/`` and the same cell's
-``config.json``: then the method resumes from its checkpoint (``run.json`` lists each ``resumed`` attempt). ``RESULTS/matrix.json``
-lists every cell ever asked of the results directory, so a report can say which are missing.
+``config.json``: then the method resumes from its checkpoint (``run.json`` lists each
+``resumed`` attempt). ``RESULTS/matrix.json`` lists every cell ever asked of the results
+directory, so a report can say which are missing.
 """
 
 from __future__ import annotations
