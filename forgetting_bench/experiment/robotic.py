@@ -67,6 +67,16 @@ METHODS = {
 }
 
 
+SCRATCH_IGNORES = frozenset({
+    "coef", "memory", "reset_last_layer",  # fine-tuning options of the retention methods
+    "pretrain", "pretrain_episodes", "pretrain_epochs", "pretrain_sac_steps",  # probes only
+    "probe_states",
+})  # fmt: skip
+"""The parameters that a ``scratch`` run's success does not depend on: a setting that differs
+from a scratch run only in these has that run as its forward-transfer reference (pre-training
+still chooses the probe states of a scratch run, not what it learns)."""
+
+
 @dataclass(frozen=True)
 class RoboticConfig:
     """A fine-tuning run on a RoboticSequence (SPEC §3.1's SAC; FPC's defaults)."""
