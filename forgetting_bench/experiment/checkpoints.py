@@ -1,8 +1,12 @@
 """What lets a long run survive a kill: numbered checkpoints and an append-only training log.
 
 :class:`Checkpoints` keeps ``<root>/<step>/`` directories; one counts only once its ``COMPLETE``
-marker is written (last), and older ones are removed after a newer one is complete, so a kill at
-any moment leaves at least one whole checkpoint (or none yet).
+marker is written (last), holding the size and SHA-256 of each of its files. The two newest whole
+checkpoints are kept and older ones removed after a newer one is complete, so a kill at any
+moment leaves a whole checkpoint (or none yet), and one damaged later (a truncated
+``model.zip``, a disk error) has an older one to fall back to: :meth:`Checkpoints.latest` skips
+a checkpoint whose files do not match its manifest, :meth:`Checkpoints.discard_damaged` removes
+those and says what was wrong, :meth:`Checkpoints.discard` removes one that fails to load.
 
 :class:`TidyCSV` is an output format for SB3's logger that appends ``step,key,value`` rows: new
 keys may appear at any time without rewriting the file, and a resumed run first cuts the rows
@@ -13,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -24,7 +29,7 @@ import pandas as pd
 from stable_baselines3.common.logger import KVWriter, Logger, TensorBoardOutputFormat
 
 from forgetting_bench.experiment.rundir import now
-from forgetting_bench.storage import atomic_write_json, atomic_write_text
+from forgetting_bench.storage import atomic_write_json, atomic_write_text, manifest, verify
 
 COMPLETE = "COMPLETE"
 
@@ -35,36 +40,80 @@ class Checkpoints:
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
 
-    def _complete(self) -> list[Path]:
-        if not self.root.is_dir():
-            return []
-        done = [p for p in self.root.iterdir() if p.name.isdigit() and (p / COMPLETE).is_file()]
-        return sorted(done, key=lambda p: int(p.name))
+    def _marked(self) -> list[Path]:
+        """The checkpoints marked complete, oldest first (whole or damaged)."""
+        return [p for p in self._steps() if (p / COMPLETE).is_file()]
+
+    @staticmethod
+    def damage(directory: Path) -> list[str]:
+        """What is wrong with the checkpoint marked complete in ``directory``: one line per
+        missing, resized or altered file of its manifest, or why the marker cannot be read;
+        empty for a whole checkpoint."""
+        try:
+            marker = json.loads((directory / COMPLETE).read_text(encoding="utf-8"))
+        except (OSError, ValueError) as error:
+            return [f"{COMPLETE} unreadable ({error})"]
+        files = marker.get("files") if isinstance(marker, dict) else None
+        if not isinstance(files, dict) or not files:
+            return [f"{COMPLETE} lists no files (written by an older version)"]
+        return verify(directory, files)
 
     def latest(self) -> tuple[int, Path] | None:
-        """The step and directory of the newest complete checkpoint, if any."""
-        done = self._complete()
-        return (int(done[-1].name), done[-1]) if done else None
+        """The step and directory of the newest whole checkpoint (marked complete, and every
+        file as its manifest records it), if any; damaged newer ones are skipped, not removed
+        (:meth:`discard_damaged` does that)."""
+        for directory in reversed(self._marked()):
+            if not self.damage(directory):
+                return int(directory.name), directory
+        return None
+
+    def discard(self, step: int) -> None:
+        """Remove the checkpoint at ``step`` (e.g. one whose files verify but fail to load), so
+        that :meth:`latest` falls back to the one before."""
+        shutil.rmtree(self.root / str(step), ignore_errors=True)
+
+    def discard_damaged(self) -> list[str]:
+        """Remove every checkpoint marked complete whose files do not match its manifest;
+        return one line for each, naming it and what is wrong."""
+        lines = []
+        for directory in self._marked():
+            problems = self.damage(directory)
+            if problems:
+                shutil.rmtree(directory, ignore_errors=True)
+                lines.append(f"checkpoint {directory} is damaged ({'; '.join(problems)}); removed")
+        return lines
 
     @contextmanager
     def write(self, step: int) -> Iterator[Path]:
         """A fresh directory for the checkpoint at ``step``: fill it inside the ``with``; on a
-        clean exit it is marked complete and the older checkpoints are removed."""
+        clean exit its manifest is written into its ``COMPLETE``, and of the others only the
+        newest whole one is kept (damaged, older and partly written ones are removed)."""
         directory = self.root / str(step)
         if directory.exists():
             shutil.rmtree(directory)
         directory.mkdir(parents=True)
         yield directory
-        atomic_write_json(directory / COMPLETE, {"written_at": now()})
-        for old in self._complete():
-            if int(old.name) != step:
-                shutil.rmtree(old)
-        for partial in self.root.iterdir():  # left by a kill half-way through writing
-            if partial.name.isdigit() and not (partial / COMPLETE).is_file():
-                shutil.rmtree(partial)
+        files = manifest(directory, exclude={COMPLETE})
+        atomic_write_json(directory / COMPLETE, {"written_at": now(), "files": files})
+        fallback = None
+        for other in reversed(self._steps()):
+            if other == directory:
+                continue
+            if fallback is None and int(other.name) < step and self._whole(other):
+                fallback = other
+            else:  # older than the fallback, damaged, newer (stale), or partly written
+                shutil.rmtree(other)
 
-    def remove(self) -> None:
-        shutil.rmtree(self.root, ignore_errors=True)
+    def _steps(self) -> list[Path]:
+        """Every checkpoint directory, whole or not, oldest first."""
+        if not self.root.is_dir():
+            return []
+        return sorted(
+            (p for p in self.root.iterdir() if p.name.isdigit()), key=lambda p: int(p.name)
+        )
+
+    def _whole(self, directory: Path) -> bool:
+        return (directory / COMPLETE).is_file() and not self.damage(directory)
 
 
 LOG_COLUMNS = ["step", "key", "value"]
