@@ -31,10 +31,12 @@ def output_layers(network: nn.Module) -> list[nn.Linear]:
 
 
 def reset_last_layer(
-    model: SAC, networks: Iterable[Literal["actor", "critic"]] = ("actor",)
+    model: SAC, networks: Iterable[Literal["actor", "critic"]] = ("actor", "critic")
 ) -> None:
     """Re-initialise the output layers of ``model``'s actor and/or critic (PyTorch's default
-    init, from torch's global generator), and the critic target's copy with the critic."""
+    init, from torch's global generator), and the critic target's copy with the critic. FPC
+    Fig. 13 resets the last layer of the policy and of the critics (the default); call it after
+    the regularisers have captured π_pre (``start_finetuning``), not before."""
     for name in networks:
         if name not in ("actor", "critic"):
             raise ValueError(f"invalid network {name!r}; valid: actor, critic")

@@ -43,12 +43,18 @@ class Cell:
     seed: int
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        """The cell as ``config.json`` records it: its testbed, method, seed, every parameter
+        and, for testbeds whose parameters name data (a sequence), what they resolve to now."""
+        data = {
             "testbed": self.testbed,
             "method": self.method,
             "seed": self.seed,
             "params": to_dict(self.config),
         }
+        resolve = testbed(self.testbed).resolve
+        if resolve is not None:
+            data["resolved"] = resolve(self.config)
+        return data
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Cell:

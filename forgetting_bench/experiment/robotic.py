@@ -13,15 +13,27 @@ em          episodic memory: pre-training transitions in a protected part of the
 kl          kickstarting: KL(π_pre ‖ π_θ) on the online batch (λ 0.5)
 ==========  ========================================================================
 
-Every ``eval_every`` steps the run records, per evaluation point (``metrics.csv``): the whole
-sequence's success (``success``, all stages solved; ``score``, fraction of stages solved), each
-stage's success evaluated on its own (``stage<k>``), and the probes on the pre-training states:
-``expert_loglik`` (mean log π_θ of the scripted expert's actions), ``prior_loglik`` (of π_pre's
-own actions: the scripted experts' actions often sit at ±1, where a tanh-Gaussian has almost no
-density, so ``expert_loglik`` is dominated by a few saturated actions), ``kl_prior``
-(KL(π_pre ‖ π_θ)) and ``cka/actor.<layer>``, ``cka/critic.<layer>`` (linear CKA of every linear
-layer of actor and critics against the pre-trained networks'). ``arrays.npz`` keeps the probe
+Every ``eval_every`` steps the run records, per evaluation point (``metrics.csv``), with the
+stochastic policy on ``eval_episodes`` episodes and the deterministic one on one more (SPEC §3.1):
+the whole sequence's success as FPC defines it, the fraction of its stages solved (``success``;
+FPC Algorithm 2 returns the number of solved environments, Fig. 3 plots "how many tasks it can
+solve on average"), the fraction of episodes that solve every stage (``all_solved``), each stage's
+success evaluated on its own (``stage<k>``), the same of the deterministic episode (``*_det``),
+and the probes on the pre-training states: ``expert_loglik`` (mean log π_θ of the scripted
+expert's actions), ``prior_loglik`` (of π_pre's own actions: the scripted experts' actions often
+sit at ±1, where a tanh-Gaussian has almost no density, so ``expert_loglik`` is dominated by a
+few saturated actions), ``kl_prior`` (KL(π_pre ‖ π_θ)) and linear CKA against the pre-trained
+networks (FPC App. B, "activations after each layer"): ``cka/actor.layer<j>`` and
+``cka/critic.qf<i>.layer<j>`` of every trunk layer's post-activation output on all probe states,
+and ``cka/actor.head<k>``, ``cka/critic.qf<i>.head<k>`` of stage k's own head on stage k's probe
+states (a head never used on a state does not enter its figure). ``arrays.npz`` keeps the probe
 states and each one's log-likelihoods at every evaluation point (for FPC Fig. 4's PCA).
+
+Seeds: everything random derives from the run's seed
+(:func:`~forgetting_bench.seeding.derive_seed`). The evaluation is one fixed set of layouts per
+run seed, the same at every evaluation point, so a curve moves with the policy rather than with
+the draw of layouts; episode ``e`` of stage ``k`` on its own has the layout of stage ``k`` in the
+whole-sequence episode ``e``.
 """
 
 from __future__ import annotations
@@ -30,6 +42,8 @@ import copy
 import json
 import os
 import shutil
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -42,19 +56,27 @@ from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
 from forgetting_bench.agents.checkpoint import load_training_state, save_training_state
 from forgetting_bench.agents.finetuning import reset_last_layer
 from forgetting_bench.agents.pretrained import PretrainConfig, pretrain
-from forgetting_bench.agents.pretraining import Transitions, stage_success
+from forgetting_bench.agents.pretraining import Transitions
 from forgetting_bench.agents.sac import RegularisedSAC
 from forgetting_bench.config import require
+from forgetting_bench.errors import CheckpointError
 from forgetting_bench.experiment.checkpoints import Checkpoints, make_logger, truncate_log
 from forgetting_bench.experiment.result import RunResult
 from forgetting_bench.experiment.rundir import CHECKPOINTS, SB3_LOG, write_progress
+from forgetting_bench.metrics.cka import linear_cka
 from forgetting_bench.metrics.forgetting import forgetting
-from forgetting_bench.metrics.probes import cka_per_layer, expert_log_likelihood, kl_from_prior
-from forgetting_bench.regularisers import EWC, L2, BehaviouralCloning, KLToPrior
+from forgetting_bench.metrics.probes import (
+    ACTIVATIONS,
+    cka_per_layer,
+    expert_log_likelihood,
+    kl_from_prior,
+)
+from forgetting_bench.regularisers import REGULARISERS
+from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_text
 from forgetting_bench.testbeds.check import run_episode
 from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
-from forgetting_bench.testbeds.sequences import load_sequence
+from forgetting_bench.testbeds.sequences import TaskSequence, load_sequence
 
 METHODS = {
     "finetune": "fine-tune the pre-trained agent, no regulariser (FT)",
@@ -105,19 +127,24 @@ class RoboticConfig:
     """The regulariser's coefficient; -1 uses FPC's default for the method."""
     memory: int = 10_000
     """BC's stored states, or EM's protected transitions."""
-    reset_last_layer: bool = False
-    """Re-initialise the actor's output heads before fine-tuning (FPC Fig. 13)."""
+    reset_last_layer: Literal["none", "actor+critic", "actor"] = "none"
+    """Re-initialise the output heads before fine-tuning, after the regularisers have captured
+    π_pre (FPC Fig. 13 resets the policy's and the critics' last layer: ``actor+critic``)."""
     learning_starts: int = 1_000
     """SAC steps of random actions before learning (also after loading the pre-trained agent)."""
     buffer_size: int = 100_000
     """Replay buffer size (transitions)."""
     probe_states: int = 512
     """Pre-training states the probes (log-likelihood, KL, CKA) are computed on."""
+    threads: int = 1
+    """Torch threads of the run. Part of the computation (a matrix product summed in another
+    order differs at about 1e-7), so it is fixed by the cell, not by ``--workers``."""
 
     def __post_init__(self) -> None:
         load_sequence(self.sequence)
         for name in ("steps", "eval_every", "eval_episodes", "width", "depth", "pretrain_episodes",
-                     "pretrain_epochs", "memory", "buffer_size", "probe_states"):  # fmt: skip
+                     "pretrain_epochs", "memory", "buffer_size",
+                     "probe_states", "threads"):  # fmt: skip
             require(
                 getattr(self, name) >= 1, f"invalid {name}={getattr(self, name)!r}; valid: >= 1"
             )
@@ -147,14 +174,31 @@ def cache_dir() -> Path:
     return Path(os.environ.get("FORGETTING_BENCH_CACHE", default))
 
 
-def _regularisers(method: str, config: RoboticConfig) -> list:
-    coef = {} if config.coef == -1.0 else {"coef": config.coef}
+def resolved(config: RoboticConfig) -> dict:
+    """What the config's names stand for when the cell is made, recorded in its ``config.json``
+    (a report reads the stages from there, not from today's sequence files)."""
+    sequence = load_sequence(config.sequence)
     return {
-        "l2": lambda: [L2(**coef)],
-        "ewc": lambda: [EWC(**coef)],
-        "bc": lambda: [BehaviouralCloning(**coef, memory_size=config.memory)],
-        "kl": lambda: [KLToPrior(**coef)],
-    }.get(method, list)()
+        "sequence": {
+            "name": sequence.name, "version": sequence.version,
+            "stages": list(sequence.stages), "pretrained": list(sequence.pretrained),
+        }
+    }  # fmt: skip
+
+
+RESETS = {"none": (), "actor": ("actor",), "actor+critic": ("actor", "critic")}
+"""``reset_last_layer`` -> the networks whose output layer is re-initialised."""
+
+
+def _regularisers(method: str, config: RoboticConfig) -> list:
+    """The method's regularisers (none for ``finetune``, ``scratch`` and ``em``), built from
+    :data:`~forgetting_bench.regularisers.REGULARISERS` with the config's coefficient."""
+    if method not in REGULARISERS:
+        return []
+    kwargs = {} if config.coef == -1.0 else {"coef": config.coef}
+    if method == "bc":
+        kwargs["memory_size"] = config.memory
+    return [REGULARISERS[method](**kwargs)]
 
 
 def run_robotic(
@@ -165,46 +209,49 @@ def run_robotic(
     With ``work_dir`` (the cell's run directory) the run also logs through SB3's logger into
     ``work_dir/sb3/``, reports ``work_dir/progress.json`` and checkpoints into
     ``work_dir/checkpoints/`` at every evaluation point; called again after a kill, it resumes
-    from the newest checkpoint. Every training chunk between two evaluation points starts a new
-    episode seeded from ``(seed, step)``, so a resumed run equals an uninterrupted one.
+    from the newest checkpoint that is whole and loads (a damaged one is discarded, saying so
+    on stderr). Every training chunk between two evaluation points starts a new episode seeded
+    from ``(seed, chunk)``, so a resumed run equals an uninterrupted one. The run uses
+    ``config.threads`` torch threads (and restores the caller's count when it returns).
     """
-    require(
-        method in METHODS, f"unknown method {method!r}; known: {', '.join(METHODS)}"
-    )  # direct calls
+    require(method in METHODS, f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _run(config, seed, method, work_dir)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(config: RoboticConfig, seed: int, method: str, work_dir: Path | None) -> RunResult:
     torch.manual_seed(seed)
     env = make_robotic_sequence(config.sequence)
+    sequence = load_sequence(config.sequence)
     artefact = pretrain(config.pretrain_config(seed), cache_dir())
     retained = artefact.transitions()
     # SB3 builds the (EM) replay buffer with these settings while loading.
     pretrained = artefact.load(env, **_sac_settings(config, seed, method))
-    prior = copy.deepcopy(pretrained.policy)
-    probes = Probes.sample(retained, config.probe_states, seed)
-    checkpoints = Checkpoints(work_dir / CHECKPOINTS) if work_dir is not None else None
-    latest = checkpoints.latest() if checkpoints is not None else None
-    if latest is None:
+    prior = copy.deepcopy(pretrained.policy)  # π_pre, before anything modifies it
+    probes = Probes.sample(retained, config.probe_states, seed, env.one_hot_slice)
+    resumed = _resume(config, method, env, work_dir) if work_dir is not None else None
+    if resumed is None:
         model, record, first = _start_finetuning(pretrained, method, config, retained), Record(), 0
         if work_dir is not None:
             shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
     else:
-        done, directory = latest
-        model = load_training_state(
-            RegularisedSAC, directory, env, _regularisers(method, config), device="cpu"
-        )
-        record, first = Record.load(directory), done + config.eval_every
-        truncate_log(work_dir / SB3_LOG / "progress.csv", done)
+        model, record, first = resumed
     if work_dir is not None:
         model.set_logger(make_logger(work_dir / SB3_LOG))
 
     eval_env = make_robotic_sequence(config.sequence)  # training keeps its episode in `env`
-    pretrained_stages = load_sequence(config.sequence).pretrained
-    known = [k for k, stage in enumerate(env.stage_names) if stage in pretrained_stages]
+    known = [k for k, stage in enumerate(env.stage_names) if stage in sequence.pretrained]
     for step in range(first, config.steps + 1, config.eval_every):
         if step > 0:
-            model.env.seed(_chunk_seed(seed, step))
+            model.env.seed(derive_seed(seed, "training-episode", step // config.eval_every))
             model._last_obs = None  # SB3 resets (with that seed) when learn() begins
             # The first call starts fine-tuning's own step count (and learning_starts).
             model.learn(config.eval_every, reset_num_timesteps=step == config.eval_every)
-        row, loglik = _evaluate(model, eval_env, prior, probes, config, seed, step)
+        row, loglik = _evaluate(model, eval_env, prior, probes, config, seed, step, known)
         record.add(row, loglik)
         if work_dir is None:
             continue
@@ -216,15 +263,43 @@ def run_robotic(
         write_progress(work_dir, step=step, steps=config.steps, success=row["success"],
                        pretrained=pretrained_success)  # fmt: skip
         if step < config.steps:
-            with checkpoints.write(step) as directory:
+            with Checkpoints(work_dir / CHECKPOINTS).write(step) as directory:
                 save_training_state(model, directory)
                 record.save(directory)
     metrics = pd.DataFrame(record.rows)
     return RunResult(
         metrics=metrics,
-        summary=_summary(metrics, env.stage_names, pretrained_stages),
+        summary=_summary(metrics, sequence),
         arrays={"probe_observations": probes.observations.numpy(), **record.arrays()},
     )
+
+
+def _resume(
+    config: RoboticConfig, method: str, env, work_dir: Path
+) -> tuple[RegularisedSAC, Record, int] | None:
+    """The agent, record and next step of the newest checkpoint in ``work_dir`` that is whole
+    and loads; damaged or unloadable ones are discarded (saying so). None: start afresh."""
+    checkpoints = Checkpoints(work_dir / CHECKPOINTS)
+
+    def say(line: str) -> None:
+        print(f"forgetting-bench: {work_dir.name}: {line}", file=sys.stderr)
+
+    for line in checkpoints.discard_damaged():
+        say(line)
+    while (latest := checkpoints.latest()) is not None:
+        done, directory = latest
+        try:
+            model = load_training_state(
+                RegularisedSAC, directory, env, _regularisers(method, config), device="cpu"
+            )
+            record = Record.load(directory)
+        except (CheckpointError, OSError, ValueError, KeyError) as error:
+            say(f"checkpoint {done} does not load ({error}); discarded")
+            checkpoints.discard(done)
+            continue
+        truncate_log(work_dir / SB3_LOG / "progress.csv", done)
+        return model, record, done + config.eval_every
+    return None
 
 
 @dataclass
@@ -256,18 +331,23 @@ class Record:
 @dataclass(frozen=True)
 class Probes:
     """The fixed states of the pre-trained stages the probes run on (visited by π_pre), with the
-    scripted expert's action and π_pre's own (sampled) action at each."""
+    scripted expert's action, π_pre's own (sampled) action and the stage of each."""
 
     observations: torch.Tensor
     expert_actions: torch.Tensor
     prior_actions: torch.Tensor
+    stages: np.ndarray
+    """``(n,)`` the stage (index in the whole sequence, from the one-hot) of each state."""
 
     @classmethod
-    def sample(cls, retained: Transitions, n: int, seed: int) -> Probes:
-        """``n`` of the retained pre-training transitions, drawn without replacement."""
-        keep = np.random.default_rng(seed).choice(len(retained), min(n, len(retained)), False)
+    def sample(cls, retained: Transitions, n: int, seed: int, one_hot: slice) -> Probes:
+        """``n`` of the retained pre-training transitions, drawn without replacement;
+        ``one_hot`` is where the stage one-hot sits in an observation."""
+        rng = np.random.default_rng(derive_seed(seed, "probe-states"))
+        keep = np.sort(rng.choice(len(retained), min(n, len(retained)), replace=False))
         arrays = (retained.observations, retained.expert_actions, retained.actions)
-        return cls(*(torch.as_tensor(a[keep]) for a in arrays))
+        stages = retained.observations[keep, one_hot].argmax(axis=1)
+        return cls(*(torch.as_tensor(a[keep]) for a in arrays), stages)
 
 
 def _sac_settings(config: RoboticConfig, seed: int, method: str) -> dict:
@@ -286,7 +366,8 @@ def _start_finetuning(
     model: RegularisedSAC, method: str, config: RoboticConfig, retained: Transitions
 ) -> RegularisedSAC:
     """The agent fine-tuning starts from: the pre-trained one (or a fresh one for ``scratch``)
-    with the method's regularisers started, memory filled and (optionally) heads re-initialised."""
+    with memory filled, the method's regularisers started on π_pre, then (optionally) its heads
+    re-initialised."""
     if method == "scratch":
         model = RegularisedSAC(
             type(model.policy), model.env, learning_rate=1e-3, batch_size=128, device="cpu",
@@ -298,59 +379,125 @@ def _start_finetuning(
         model.replay_buffer.protect(
             r.observations, r.next_observations, r.actions, r.rewards, r.terminals
         )
-    if config.reset_last_layer and method != "scratch":
-        reset_last_layer(model)
+    # The regularisers capture π_pre (BC's targets, EWC's Fisher, KL's prior) before the reset
+    # changes it: what they retain is the pre-trained policy, not the re-initialised heads.
     model.start_finetuning(retained.pretrain_data())
+    if method != "scratch":
+        reset_last_layer(model, RESETS[config.reset_last_layer])
     return model
 
 
-def _chunk_seed(seed: int, step: int) -> int:
-    """The seed of the training episode that starts at ``step``."""
-    return int(np.random.SeedSequence([seed, step]).generate_state(1)[0])
-
-
 def _evaluate(
-    model, env, prior, probes: Probes, config: RoboticConfig, seed: int, step: int
+    model: RegularisedSAC,
+    env,
+    prior,
+    probes: Probes,
+    config: RoboticConfig,
+    seed: int,
+    step: int,
+    known: list[int],
 ) -> tuple[dict, np.ndarray]:
     """The metrics row at ``step`` and the log-likelihood of the expert's and of π_pre's action
-    at every probe state, ``(2, n)``."""
-    eval_seed = 1_000_000 + seed * 1_000 + step // config.eval_every
+    at every probe state, ``(2, n)``. ``known`` are the pre-trained stages (whose heads the CKA
+    probes)."""
 
-    def act(obs: np.ndarray) -> np.ndarray:
-        return model.predict(obs, deterministic=False)[0]
+    def policy(obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        return model.predict(obs, deterministic=deterministic)[0]
 
-    ends = [run_episode(env, act, eval_seed + 100 * e)[0] for e in range(config.eval_episodes)]
-    solved, score = [info["success"] for info in ends], [info["score"] for info in ends]
-    per_stage = stage_success(
-        model.actor, env, config.eval_episodes, seed=eval_seed, deterministic=False
-    )
-    row = {"step": step, "success": float(np.mean(solved)), "score": float(np.mean(score))}
-    row |= {f"stage{k}": rate for k, rate in enumerate(per_stage)}
-    obs, actions = probes.observations, probes.expert_actions
+    row = {"step": step, **success_row(env, policy, evaluation_seeds(seed, config.eval_episodes))}
+    obs = probes.observations
     loglik = np.stack([
-        expert_log_likelihood(model.actor, obs, actions),
+        expert_log_likelihood(model.actor, obs, probes.expert_actions),
         expert_log_likelihood(model.actor, obs, probes.prior_actions),
     ])  # fmt: skip
     row["expert_loglik"], row["prior_loglik"] = map(float, loglik.mean(axis=1))
     row["kl_prior"] = kl_from_prior(prior.actor, model.actor, obs)
-    for name, network, forward in (
-        ("actor", "actor", lambda net: net(obs, deterministic=True)),
-        ("critic", "critic", lambda net: net(obs, actions)),
-    ):
-        cka = cka_per_layer(getattr(prior, network), getattr(model, network), forward)
-        row |= {f"cka/{name}.{layer}": value for layer, value in cka.items()}
+    row |= _cka(prior, model, probes, known)
     return row, loglik
 
 
-def _summary(metrics: pd.DataFrame, stages: list[str], pretrained: tuple[str, ...]) -> dict:
-    summary = {
-        "success_final": float(metrics["success"].iloc[-1]),
-        "success_mean": float(metrics["success"].mean()),
-    }
-    for k, stage in enumerate(stages):
+def evaluation_seeds(seed: int, episodes: int) -> list[int]:
+    """The run's evaluation episodes: ``episodes`` stochastic ones, then the deterministic one.
+    The same at every evaluation point (one fixed set of layouts per run seed)."""
+    return [derive_seed(seed, "evaluation", e) for e in range(episodes + 1)]
+
+
+def success_row(
+    env, policy: Callable[[np.ndarray, bool], np.ndarray], seeds: list[int]
+) -> dict[str, float]:
+    """Success with ``policy(obs, deterministic)`` on the episodes ``seeds`` (all but the last
+    stochastic, the last deterministic: columns ``*_det``), of the whole sequence and of each
+    stage on its own (FPC §3.1, modes a and b).
+
+    ``success`` is FPC's whole-sequence success, the fraction of the sequence's stages solved
+    (Algorithm 2 returns the number of solved environments; Fig. 3's left panel is "how many
+    tasks it can solve on average"), ``all_solved`` the fraction of episodes solving every
+    stage, ``stage<k>`` the success of stage k played alone.
+    """
+    row = {}
+    for suffix, deterministic, episodes in (("", False, seeds[:-1]), ("_det", True, seeds[-1:])):
+
+        def act(obs: np.ndarray, deterministic: bool = deterministic) -> np.ndarray:
+            return policy(obs, deterministic)
+
+        ends = [run_episode(env, act, s)[0] for s in episodes]
+        row[f"success{suffix}"] = float(np.mean([info["score"] for info in ends]))
+        row[f"all_solved{suffix}"] = float(np.mean([info["success"] for info in ends]))
+        for k in range(len(env.stages)):
+            alone = [run_episode(env, act, s, start_stage=k, end_stage=k + 1)[0] for s in episodes]
+            row[f"stage{k}{suffix}"] = float(np.mean([info["success"] for info in alone]))
+    return row
+
+
+@torch.no_grad()
+def _cka(prior, model: RegularisedSAC, probes: Probes, known: list[int]) -> dict[str, float]:
+    """Linear CKA against π_pre's networks (FPC App. B): the post-activation output of every
+    trunk layer on all probe states (``cka/actor.layer<j>``, ``cka/critic.qf<i>.layer<j>``),
+    and each pre-trained stage's own head on its own states (``cka/actor.head<k>``: the head's
+    mean and log-std; ``cka/critic.qf<i>.head<k>``: its Q-value at π_pre's action)."""
+    obs, actions = probes.observations, probes.prior_actions
+    row = {}
+    for network, forward in (
+        ("actor", lambda net: net(obs, deterministic=True)),
+        ("critic", lambda net: net(obs, actions)),
+    ):
+        cka = cka_per_layer(getattr(prior, network), getattr(model, network), forward, ACTIVATIONS)
+        row |= {f"cka/{network}.{label}": value for label, value in _layer_labels(cka).items()}
+    for k in known:
+        mine = torch.as_tensor(probes.stages == k)
+        if int(mine.sum()) < 2:
+            continue
+        outputs = [torch.cat(net.get_action_dist_params(obs[mine])[:2], dim=1)
+                   for net in (prior.actor, model.actor)]  # fmt: skip
+        row[f"cka/actor.head{k}"] = linear_cka(*(o.numpy() for o in outputs))
+        pairs = zip(
+            *(net(obs[mine], actions[mine]) for net in (prior.critic, model.critic)), strict=True
+        )
+        for i, (reference, current) in enumerate(pairs):
+            row[f"cka/critic.qf{i}.head{k}"] = linear_cka(reference.numpy(), current.numpy())
+    return row
+
+
+def _layer_labels(by_module: dict[str, float]) -> dict[str, float]:
+    """CW trunk activations by module name (``trunk.2``, ``qf0.trunk.4``, in forward order) ->
+    by layer (``layer1``, ``qf0.layer2``): the j-th activation of a trunk is layer j's output."""
+    labels, count = {}, {}
+    for name, value in by_module.items():
+        trunk = name.rsplit(".", 1)[0]
+        count[trunk] = count.get(trunk, 0) + 1
+        labels[trunk.removesuffix("trunk") + f"layer{count[trunk]}"] = value
+    return labels
+
+
+def _summary(metrics: pd.DataFrame, sequence: TaskSequence) -> dict:
+    summary = {}
+    for column in ("success", "all_solved"):
+        summary[f"{column}_final"] = float(metrics[column].iloc[-1])
+        summary[f"{column}_mean"] = float(metrics[column].mean())
+    for k, stage in enumerate(sequence.stages):
         column = f"stage{k}"
         summary[f"{column}_mean"] = float(metrics[column].mean())
-        if stage in pretrained:
+        if stage in sequence.pretrained:
             drop = forgetting(metrics["step"], metrics[column]).as_dict()
             summary |= {f"{column}_{key}": value for key, value in drop.items()}
     return summary

@@ -10,12 +10,13 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import partial
+from typing import Any
 
 from forgetting_bench.agents.reinforce import AppleConfig, run_apple
 from forgetting_bench.errors import UnknownNameError
 from forgetting_bench.experiment.result import RunResult
 from forgetting_bench.experiment.robotic import METHODS as ROBOTIC_METHODS
-from forgetting_bench.experiment.robotic import RoboticConfig, run_robotic
+from forgetting_bench.experiment.robotic import RoboticConfig, resolved, run_robotic
 from forgetting_bench.testbeds.two_state_mdp import MDPConfig, run_mdp
 
 
@@ -37,6 +38,9 @@ class Testbed:
     description: str
     config: type
     methods: Mapping[str, Method]
+    resolve: Callable[[Any], dict[str, Any]] | None = None
+    """``config -> what its names stand for now`` (e.g. a sequence's stages), recorded in each
+    cell's ``config.json`` as ``resolved``, so results are read as they were made."""
 
     def method(self, name: str) -> Method:
         try:
@@ -47,12 +51,12 @@ class Testbed:
 
 TESTBEDS: dict[str, Testbed] = {
     "mdp": Testbed(
-        "two-state MDP of FPC Fig. 2: exact gradient ascent on v0(theta) (SPEC 1.1)",
+        "two-state MDP of FPC Fig. 2 and App. A: exact gradient ascent on v0(theta)",
         MDPConfig,
         {"finetune": Method("projected gradient ascent from the pre-trained theta0", run_mdp)},
     ),
     "apple": Testbed(
-        "AppleRetrieval of FPC App. A.1: REINFORCE with a two-parameter sigmoid policy (SPEC 1.2)",
+        "AppleRetrieval of FPC App. A.1: REINFORCE (Algorithm 1), a two-parameter sigmoid policy",
         AppleConfig,
         {
             "finetune": Method(
@@ -66,12 +70,13 @@ TESTBEDS: dict[str, Testbed] = {
         },
     ),
     "robotic": Testbed(
-        "RoboticSequence of FPC 3.1: SAC fine-tuning of a pre-trained agent (SPEC 1.3, 2, 3.1)",
+        "RoboticSequence of FPC 3.1 (Algorithm 2): SAC fine-tuning of a pre-trained agent",
         RoboticConfig,
         {
             method: Method(description, partial(run_robotic, method=method), resumable=True)
             for method, description in ROBOTIC_METHODS.items()
         },
+        resolve=resolved,
     ),
 }
 

@@ -3,7 +3,8 @@
 - :func:`expert_log_likelihood`: ``log π_θ(a* | s)`` of expert actions at stored states (FPC
   Fig. 4: its mean over fine-tuning, and per state for the PCA scatter);
 - :func:`kl_from_prior`: mean ``KL(π_pre ‖ π_θ)`` on pre-training states (FPC Fig. 25);
-- :func:`cka_per_layer`: linear CKA between every layer's activations of a reference network
+- :func:`cka_per_layer`: linear CKA between every layer's activations (by default the
+  post-activation outputs, FPC App. B: "activations after each layer") of a reference network
   (the pre-trained one) and the current one on the same inputs, captured with forward hooks.
 """
 
@@ -24,6 +25,11 @@ from forgetting_bench.regularisers.functional import (
     sb3_gaussian_params,
     squashed_gaussian_log_prob,
 )
+
+ACTIVATIONS: tuple[type[nn.Module], ...] = (
+    nn.Tanh, nn.ReLU, nn.LeakyReLU, nn.ELU, nn.GELU, nn.SiLU, nn.Sigmoid
+)  # fmt: skip
+"""The activation modules whose outputs are a layer's post-activation output."""
 
 
 @torch.no_grad()
@@ -57,7 +63,7 @@ def kl_from_prior(
 
 @contextmanager
 def recorded_activations(
-    network: nn.Module, layer_types: tuple[type, ...] = (nn.Linear,)
+    network: nn.Module, layer_types: tuple[type, ...] = ACTIVATIONS
 ) -> Iterator[dict[str, Tensor]]:
     """While open, the outputs of every submodule of ``layer_types`` by module name (the last
     forward pass's); the hooks are removed on exit."""
@@ -82,11 +88,17 @@ def cka_per_layer(
     reference: nn.Module,
     current: nn.Module,
     forward: Callable[[nn.Module], Any],
-    layer_types: tuple[type, ...] = (nn.Linear,),
+    layer_types: tuple[type, ...] = ACTIVATIONS,
 ) -> dict[str, float]:
     """Linear CKA per layer between ``reference`` and ``current`` (same architecture), whose
     activations come from ``forward(network)`` — e.g. ``lambda actor: actor(obs)`` on a fixed
-    batch of trajectory states."""
+    batch of trajectory states — by the name of each module of ``layer_types`` (default: the
+    activation functions, so each layer's post-activation output; ``(nn.Linear,)`` gives the
+    pre-activation outputs and the output layers).
+
+    An output layer that holds several heads (a multi-head network) is one matrix over all its
+    heads: measure a head on the states that use it instead (as the RoboticSequence probe
+    does), or heads never used on these states change the figure."""
     with recorded_activations(reference, layer_types) as ref:
         forward(reference)
     with recorded_activations(current, layer_types) as cur:

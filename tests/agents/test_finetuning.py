@@ -38,11 +38,17 @@ def test_reset_last_layer_changes_only_the_output_layers(
     assert len(output_layers(model.actor)) == (1 if cw else 2)
 
 
-def test_only_the_actor_by_default_and_bad_names_are_refused() -> None:
+def test_actor_and_critics_by_default_and_bad_names_are_refused() -> None:
+    """FPC Fig. 13 resets the last layer of the policy and of the critics."""
     model = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8]), seed=0, device="cpu")
     before = _state(model)
     reset_last_layer(model)
     after = _state(model)
-    assert all(torch.equal(after[k], before[k]) for k in after if not k.startswith("actor."))
+    changed = {k.rsplit(".", 1)[0] for k in after if not torch.equal(after[k], before[k])}
+    assert {"actor.mu", "critic.qf0.2", "critic_target.qf1.2"} <= changed
+    only_actor = _state(model)
+    reset_last_layer(model, ["actor"])
+    after = _state(model)
+    assert all(torch.equal(after[k], only_actor[k]) for k in after if not k.startswith("actor."))
     with pytest.raises(ValueError, match="invalid network 'policy'"):
         reset_last_layer(model, ["policy"])

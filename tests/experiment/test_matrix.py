@@ -143,7 +143,7 @@ FPC_MATRICES = {  # FPC's Meta-World experiments (SPEC §4): matrix -> what it s
     "prefix": ("sequence", {"prefix-1", "prefix-2", "prefix-3", "prefix-4"}),
     "network-size": ("width", {256, 512, 1024}),
     "bc-memory": ("memory", {100, 1_000, 10_000}),
-    "reset-last-layer": ("reset_last_layer", {False, True}),
+    "reset-last-layer": ("reset_last_layer", {"none", "actor+critic"}),
     "other-sequences": ("sequence", {"alt", "known-middle", "known-first"}),
 }
 

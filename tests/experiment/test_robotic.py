@@ -2,16 +2,36 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import shutil
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
+import torch
 
+from forgetting_bench.agents.pretrained import pretrain
 from forgetting_bench.experiment.executor import run_cells
-from forgetting_bench.experiment.matrix import parse_matrix
-from forgetting_bench.experiment.robotic import RoboticConfig, cache_dir, run_robotic
+from forgetting_bench.experiment.matrix import load_matrix, parse_matrix
+from forgetting_bench.experiment.robotic import (
+    METHODS,
+    Probes,
+    RoboticConfig,
+    _cka,
+    _regularisers,
+    _sac_settings,
+    _start_finetuning,
+    cache_dir,
+    evaluation_seeds,
+    run_robotic,
+    success_row,
+)
 from forgetting_bench.experiment.rundir import RunDirectory
+from forgetting_bench.regularisers import REGULARISERS
+from forgetting_bench.testbeds.robotic_sequence import SequenceExpert, make_robotic_sequence
+from forgetting_bench.testbeds.sequences import load_sequence
 
 TINY = dict(
     sequence="drawer-pick", steps=300, eval_every=150, eval_episodes=1, width=16, depth=1,
@@ -25,6 +45,10 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("pretrained")
 
 
+def _artefacts(cache: Path) -> list[Path]:
+    return [p for p in cache.iterdir() if not p.name.startswith(".")]
+
+
 @pytest.fixture(autouse=True)
 def _use_cache(cache: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(cache))
@@ -35,17 +59,165 @@ def test_a_finetuning_run_records_success_per_stage_and_the_probes(cache: Path) 
     result = run_robotic(RoboticConfig(**TINY), seed=0, method="finetune")
     metrics = result.metrics
     assert metrics["step"].tolist() == [0, 150, 300]
-    for column in ("success", "score", "stage0", "stage1", "expert_loglik", "kl_prior"):
+    success = ["success", "all_solved", "stage0", "stage1"]
+    success += [f"{c}_det" for c in success]  # the deterministic episode, beside the stochastic
+    for column in (*success, "expert_loglik", "prior_loglik", "kl_prior"):
         assert column in metrics and metrics[column].notna().all()
-    assert metrics[["success", "score", "stage0", "stage1"]].stack().between(0, 1).all()
+    assert metrics[success].stack().between(0, 1).all()
+    assert (metrics["success"] >= metrics["all_solved"]).all()
     start = metrics.iloc[0]
     assert start["kl_prior"] == pytest.approx(0, abs=1e-6)  # before fine-tuning: the prior itself
-    cka = [c for c in metrics if c.startswith("cka/")]
-    assert cka and all(start[c] == pytest.approx(1.0) for c in cka)
+    # Post-activation CKA of every trunk layer (depth 1) and the pre-trained stage's own head.
+    cka = {c for c in metrics if c.startswith("cka/")}
+    assert cka == {
+        "cka/actor.layer1", "cka/actor.head1",
+        *(f"cka/critic.qf{i}.{part}" for i in (0, 1) for part in ("layer1", "head1")),
+    }  # fmt: skip
+    assert all(start[c] == pytest.approx(1.0) for c in cka)
     assert metrics.iloc[-1]["kl_prior"] > 0  # fine-tuning moved the policy
     # Forgetting is summarised for the pre-trained stage only (pick-place, stage 1).
     assert "stage1_max_drop" in result.summary and "stage0_max_drop" not in result.summary
-    assert len(list(cache.iterdir())) == 1  # one pre-trained artefact
+    assert {"success_final", "all_solved_final", "all_solved_mean"} <= set(result.summary)
+    assert len(_artefacts(cache)) == 1  # one pre-trained artefact
+
+
+def test_whole_sequence_success_is_the_fraction_of_stages_solved() -> None:
+    """FPC Algorithm 2 scores an episode by its solved stages; Fig. 3 plots them over N. A
+    policy that solves drawer-open but never pick-place has success 1/2 per solved episode and
+    never solves all stages."""
+    env = make_robotic_sequence("drawer-pick")
+    expert = SequenceExpert(env)
+
+    def first_stage_only(obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        return expert(obs) if env.stage == 0 else np.zeros(env.action_space.shape, np.float32)
+
+    row = success_row(env, first_stage_only, evaluation_seeds(0, 2))
+    assert row["stage0"] > 0 and row["stage1"] == 0
+    assert row["success"] == pytest.approx(row["stage0"] / 2)  # same layouts alone and in sequence
+    assert row["all_solved"] == 0 and row["all_solved_det"] == 0
+    assert row["success_det"] == pytest.approx(row["stage0_det"] / 2)
+
+
+def test_evaluation_uses_one_fixed_set_of_layouts_that_no_other_run_seed_shares() -> None:
+    per_seed = {seed: evaluation_seeds(seed, 10) for seed in range(50)}
+    assert all(len(set(s)) == 11 for s in per_seed.values())
+    everything = [s for seeds in per_seed.values() for s in seeds]
+    assert len(set(everything)) == len(everything)  # no run seed reuses another's layouts
+    assert evaluation_seeds(3, 10) == per_seed[3]  # the same at every evaluation point
+
+
+@pytest.fixture(scope="module")
+def started(cache: Path):
+    """The pre-trained agent of TINY, its π_pre and its retained transitions."""
+    config = RoboticConfig(**TINY)
+    artefact = pretrain(config.pretrain_config(0), cache)
+    env = make_robotic_sequence(config.sequence)
+    return config, artefact, env
+
+
+def _load(started, method: str = "finetune"):
+    config, artefact, env = started
+    model = artefact.load(env, **_sac_settings(config, 0, method))
+    return model, copy.deepcopy(model.policy), artefact.transitions()
+
+
+def _heads(network) -> dict[str, torch.Tensor]:
+    return {
+        name: param.detach().clone()
+        for name, param in network.named_parameters()
+        if ".heads." in f".{name}"
+    }
+
+
+@pytest.mark.parametrize("reset", ["actor+critic", "actor"])
+def test_bc_captures_pi_pre_before_the_last_layer_is_reset(started, reset: str) -> None:
+    config, _, _ = started
+    model, prior, retained = _load(started)
+    config = dataclasses.replace(config, reset_last_layer=reset)
+    critic_heads = _heads(model.critic)
+    model = _start_finetuning(model, "bc", config, retained)
+    (bc,) = model.regularisers
+    stored = bc.memory.rows
+    with torch.no_grad():
+        mean, log_std, _ = prior.actor.get_action_dist_params(stored["observations"])
+    torch.testing.assert_close(stored["mean"], mean)  # π_pre's outputs, not the reset heads'
+    torch.testing.assert_close(stored["log_std"], log_std)
+    assert bc.penalty(model.actor, stored["observations"]).item() > 0  # the reset moved the heads
+    after = _heads(model.critic)
+    changed = [not torch.equal(before, after[name]) for name, before in critic_heads.items()]
+    assert all(changed) if reset == "actor+critic" else not any(changed)
+    torch.testing.assert_close(model.critic.state_dict(), model.critic_target.state_dict())
+
+
+def test_reset_default_is_none_and_the_matrix_resets_actor_and_critics() -> None:
+    assert RoboticConfig().reset_last_layer == "none"
+    (matrix, _) = load_matrix("reset-last-layer")
+    values = {c.config.reset_last_layer for c in matrix.cells("smoke")}
+    assert values == {"none", "actor+critic"}
+
+
+def test_output_cka_of_a_head_ignores_the_heads_it_does_not_use(started) -> None:
+    """Changing only stage 0's heads (drawer-open's, never used on the pick-place probe states)
+    leaves the pick-place heads' CKA and every trunk layer's at 1."""
+    config, _, env = started
+    model, prior, retained = _load(started)
+    probes = Probes.sample(retained, config.probe_states, 0, env.one_hot_slice)
+    assert set(probes.stages.tolist()) == {1}
+    out = model.actor.heads.out_dim
+    with torch.no_grad():
+        model.actor.heads.linear.weight[:out].normal_()  # head 0's rows only
+        for q in model.critic.q_networks:
+            q.heads.linear.weight[:1].normal_()
+    row = _cka(prior, model, probes, known=[1])
+    assert row and all(value == pytest.approx(1.0) for value in row.values()), row
+
+
+def test_regularisers_come_from_the_one_registry_with_the_config_s_options() -> None:
+    config = RoboticConfig(**{**TINY, "coef": 3.0, "memory": 40})
+    for method, cls in REGULARISERS.items():
+        if method not in METHODS:
+            continue
+        (reg,) = _regularisers(method, config)
+        assert type(reg) is cls and reg.coef == 3.0
+    (bc,) = _regularisers("bc", config)
+    assert bc.memory.capacity == 40
+    assert _regularisers("finetune", config) == [] and _regularisers("em", config) == []
+
+
+def test_robotic_cells_record_the_resolved_sequence() -> None:
+    (cell, *_) = load_matrix("main:smoke")[0].cells()
+    sequence = load_sequence(cell.config.sequence)
+    assert cell.to_dict()["resolved"]["sequence"] == {
+        "name": sequence.name, "version": sequence.version,
+        "stages": list(sequence.stages), "pretrained": list(sequence.pretrained),
+    }  # fmt: skip
+    (toy, *_) = load_matrix("toy:smoke")[0].cells()
+    assert "resolved" not in toy.to_dict()
+
+
+@pytest.mark.slow
+def test_results_do_not_depend_on_the_callers_thread_count(cache: Path) -> None:
+    config = RoboticConfig(**{**TINY, "steps": 150})
+    runs = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        runs.append(run_robotic(config, seed=0, method="finetune").metrics)
+        assert torch.get_num_threads() == threads  # restored
+    pd.testing.assert_frame_equal(*runs, check_exact=True)
+
+
+@pytest.mark.slow
+def test_a_damaged_checkpoint_is_skipped_for_the_previous_one(
+    cache: Path, tmp_path: Path, capfd: pytest.CaptureFixture
+) -> None:
+    config = RoboticConfig(**{**TINY, "steps": 300, "eval_every": 100})
+    reference = run_robotic(config, seed=0, method="bc", work_dir=tmp_path)
+    newest = tmp_path / "checkpoints" / "200"
+    model = newest / "model.zip"
+    model.write_bytes(model.read_bytes()[:100])  # torn
+    resumed = run_robotic(config, seed=0, method="bc", work_dir=tmp_path)
+    assert "checkpoint 200" in capfd.readouterr().err
+    pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
 
 
 @pytest.mark.slow
@@ -60,7 +232,7 @@ def test_methods_share_the_pretrained_model_and_differ_in_training(cache: Path) 
     assert not np.allclose(em["kl_prior"], finetune["kl_prior"])
     scratch = run_robotic(config, 0, "scratch").metrics
     assert scratch.iloc[0]["kl_prior"] > 0  # a fresh network is not the pre-trained one
-    assert len(list(cache.iterdir())) == 1
+    assert len(_artefacts(cache)) == 1
 
 
 @pytest.mark.slow

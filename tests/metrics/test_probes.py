@@ -49,17 +49,21 @@ def test_kl_from_prior_is_zero_for_itself_and_grows_with_change(actor) -> None:
 def test_cka_per_layer_sees_only_the_layers_that_changed(actor) -> None:
     reference, obs = copy.deepcopy(actor), torch.randn(256, 3)
     same = cka_per_layer(reference, actor, lambda net: net(obs, deterministic=True))
-    assert set(same) == {"latent_pi.0", "latent_pi.2", "mu", "log_std"}
+    assert set(same) == {"latent_pi.1", "latent_pi.3"}  # post-activation (ReLU) outputs
     assert all(v == pytest.approx(1.0) for v in same.values())
     with torch.no_grad():
         actor.latent_pi[2].weight.copy_(torch.randn_like(actor.latent_pi[2].weight))
     changed = cka_per_layer(reference, actor, lambda net: net(obs, deterministic=True))
-    assert changed["latent_pi.0"] == pytest.approx(1.0)
-    assert changed["latent_pi.2"] < 0.9 and changed["mu"] < 0.99
+    assert changed["latent_pi.1"] == pytest.approx(1.0)
+    assert changed["latent_pi.3"] < 0.9
+    linear = cka_per_layer(
+        reference, actor, lambda net: net(obs, deterministic=True), layer_types=(torch.nn.Linear,)
+    )
+    assert set(linear) == {"latent_pi.0", "latent_pi.2", "mu", "log_std"} and linear["mu"] < 0.99
     assert all(not m._forward_hooks for m in actor.modules())  # the hooks are gone
 
 
 def test_recorded_activations_capture_the_last_forward(actor) -> None:
-    with recorded_activations(actor) as outputs:
+    with recorded_activations(actor, (torch.nn.Linear,)) as outputs:
         actor(torch.zeros(5, 3), deterministic=True)
     assert outputs["latent_pi.0"].shape == (5, 16) and outputs["mu"].shape == (5, 1)
