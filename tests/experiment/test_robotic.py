@@ -216,7 +216,7 @@ def test_a_damaged_checkpoint_is_skipped_for_the_previous_one(
     model = newest / "model.zip"
     model.write_bytes(model.read_bytes()[:100])  # torn
     resumed = run_robotic(config, seed=0, method="bc", work_dir=tmp_path)
-    assert "checkpoint 200" in capfd.readouterr().err
+    assert "checkpoints/200 is damaged (model.zip: 100 bytes" in capfd.readouterr().err
     pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
 
 
