@@ -14,7 +14,8 @@ kl          kickstarting: KL(π_pre ‖ π_θ) on the online batch (λ 0.5)
 ==========  ========================================================================
 
 Every ``eval_every`` steps the run records, per evaluation point (``metrics.csv``), with the
-stochastic policy on ``eval_episodes`` episodes and the deterministic one on one more (SPEC §3.1):
+stochastic policy on ``eval_episodes`` episodes and the deterministic one on one more (the
+Continual World protocol FPC follows):
 the whole sequence's success as FPC defines it, the fraction of its stages solved (``success``;
 FPC Algorithm 2 returns the number of solved environments, Fig. 3 plots "how many tasks it can
 solve on average"), the fraction of episodes that solve every stage (``all_solved``), each stage's
@@ -101,7 +102,7 @@ still chooses the probe states of a scratch run, not what it learns)."""
 
 @dataclass(frozen=True)
 class RoboticConfig:
-    """A fine-tuning run on a RoboticSequence (SPEC §3.1's SAC; FPC's defaults)."""
+    """A fine-tuning run on a RoboticSequence: SAC with the CW network (FPC §3.1, App. B.1)."""
 
     sequence: str = "main"
     """The sequence (``forgetting-bench list sequences``)."""
