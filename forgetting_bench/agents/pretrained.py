@@ -1,8 +1,8 @@
-"""Pre-trained models as cached artefacts: built from a config, stored under the config's hash.
+"""Pre-trained models as cached artefacts: built from a config, stored under a hash of it.
 
 ``pretrain(config, cache)`` returns the pre-trained agent of a sequence's pre-trained stages,
-training it only if ``cache/<hash>/`` holds no complete copy, so every cell of a matrix that
-asks for the same pre-training reuses one model. Methods (SPEC §1.3, issue 4):
+training it only if ``cache/<key>/`` holds no whole copy, so every cell of a matrix that asks for
+the same pre-training reuses one model. Methods (SPEC §1.3, issue 4):
 
 - ``bc``: behavioural cloning from the scripted experts (minutes on a CPU; the critic stays
   random);
@@ -10,23 +10,45 @@ asks for the same pre-training reuses one model. Methods (SPEC §1.3, issue 4):
   stage's success reaches ``target_success`` or ``sac_steps`` run out;
 - ``bc+sac``: BC, then SAC from it (which also trains the critic).
 
-Each artefact directory holds ``config.json``, ``model.zip`` (SB3), ``transitions.npz`` (states of
-the pre-trained stages visited by the pre-trained policy, with the expert's labels: what BC,
-EWC and episodic memory retain), ``summary.json`` (per-stage success, steps, wall time) and
-``COMPLETE``; it is written in a temporary directory and renamed into place whole (workers
-pre-training the same config at once each build their own; the first complete copy is kept).
+The key (:meth:`PretrainConfig.key`) hashes what shapes the artefact
+(:meth:`PretrainConfig.key_inputs`): the config, the sequence it names as loaded now (stages,
+pre-trained stages, version), a fingerprint of the code in :data:`CODE` and the versions of
+:data:`PACKAGES`; after a change to any, a new artefact is built beside the old one.
+
+Every seed of a pre-training is derived from ``config.seed`` with
+:func:`~forgetting_bench.seeding.derive_seed` under a purpose of :data:`SEED_PURPOSES`, so no two
+config seeds share an episode and no two purposes share a stream.
+
+The cache directory::
+
+    <key>/                  one artefact, renamed into place whole
+      config.json           the PretrainConfig
+      model.zip             the agent (SB3 zip of RegularisedSAC)
+      transitions.npz       states of the pre-trained stages visited by the pre-trained policy,
+                            with the expert's labels: what BC, EWC and episodic memory retain
+      summary.json          per-stage success, SAC steps, BC loss, wall time, and the key with
+                            its inputs (``key``, ``key_inputs``)
+      COMPLETE              the manifest (size and SHA-256) of the four files above
+    .<key>.lock             held by the one process building <key>; others wait, then use it
+    .<key>.<pid>.partial/   a build in progress (a killed builder's is removed by the next)
+
+An entry whose files do not match its ``COMPLETE`` is damaged: :func:`pretrain` says so on
+stderr (one line naming it) and rebuilds it; :func:`open_pretrained` refuses it.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
 import shutil
+import sys
 import time
 from dataclasses import asdict, dataclass
+from importlib import metadata
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -41,9 +63,36 @@ from forgetting_bench.agents.pretraining import (
 from forgetting_bench.agents.sac import RegularisedSAC
 from forgetting_bench.config import require
 from forgetting_bench.errors import CheckpointError
+from forgetting_bench.provenance import code_fingerprint
+from forgetting_bench.seeding import derive_seed
+from forgetting_bench.storage import atomic_write_json, file_lock, manifest, verify
 from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
 from forgetting_bench.testbeds.sequences import load_sequence
 from forgetting_bench.testbeds.stitched import StitchedEnv
+
+CODE = ("agents", "testbeds", "regularisers/base.py", "seeding.py")
+"""The package code an artefact depends on (:func:`~forgetting_bench.provenance.code_fingerprint`
+of these is in its key): the agents (the networks, SAC, BC, this module), the testbeds (the
+stitched env, Meta-World stages, scripted experts), the regulariser base class that SAC's training
+step calls, and the seed derivation. Whole subpackages rather than single modules: a needless
+rebuild costs minutes, a stale artefact silently wrong results."""
+
+PACKAGES = ("gymnasium", "metaworld", "mujoco", "numpy", "stable-baselines3", "torch")
+"""The distributions whose versions shape an artefact's numbers (in its key)."""
+
+SEED_PURPOSES = {
+    "pretrain/expert-episodes": "the reset seed of each noisy-expert episode BC learns from",
+    "pretrain/expert-noise": "the generator of those episodes' action noise",
+    "pretrain/bc-batches": "the order of BC's minibatches",
+    "pretrain/sac": "SAC's seed (networks, exploration, the training env), reduced to 32 bits",
+    "pretrain/evaluation": "the reset seed of each evaluation episode (fresh at every evaluation)",
+    "pretrain/retained-episodes": "the reset seed of each episode whose transitions are kept",
+}
+"""The :func:`~forgetting_bench.seeding.derive_seed` purposes of a pre-training (stable names:
+renaming one changes the numbers)."""
+
+FILES = ("config.json", "model.zip", "summary.json", "transitions.npz")
+"""The files of an artefact that ``COMPLETE`` vouches for."""
 
 
 @dataclass(frozen=True)
@@ -92,11 +141,40 @@ class PretrainConfig:
         require(self.expert_noise >= 0, f"invalid expert_noise={self.expert_noise!r}; valid: >= 0")
         require(0 < self.target_success <= 1, f"invalid target_success={self.target_success!r}")
 
+    def key_inputs(self) -> dict[str, Any]:
+        """What the cache key hashes: every field, the sequence as loaded now, the fingerprint
+        of :data:`CODE` and the versions of :data:`PACKAGES`."""
+        sequence = load_sequence(self.sequence)
+        return {
+            "config": asdict(self),
+            "sequence": {
+                "stages": list(sequence.stages),
+                "pretrained": list(sequence.pretrained),
+                "version": sequence.version,
+            },
+            "code": {"modules": list(CODE), "fingerprint": code_fingerprint(*CODE)},
+            "packages": package_versions(),
+        }
+
     @property
     def key(self) -> str:
-        """The cache key: a hash of every field."""
-        text = json.dumps(asdict(self), sort_keys=True)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        """The cache key: 16 hex digits of the SHA-256 of :meth:`key_inputs`."""
+        return _digest(self.key_inputs())
+
+    def seeds(self, purpose: str, count: int, first: int = 0) -> list[int]:
+        """Seeds ``first, ..., first + count - 1`` of ``purpose`` (one of :data:`SEED_PURPOSES`)."""
+        assert purpose in SEED_PURPOSES, purpose
+        return [derive_seed(self.seed, purpose, i) for i in range(first, first + count)]
+
+
+def _digest(inputs: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@functools.cache
+def package_versions() -> dict[str, str]:
+    """The installed version of each of :data:`PACKAGES`."""
+    return {name: metadata.version(name) for name in PACKAGES}
 
 
 @dataclass(frozen=True)
@@ -127,7 +205,8 @@ def _new_agent(config: PretrainConfig, env: StitchedEnv) -> RegularisedSAC:
         batch_size=128,
         buffer_size=100_000,
         learning_starts=1_000,
-        seed=config.seed,
+        # SB3 hands its seed to np.random.seed, which takes 32 bits.
+        seed=config.seeds("pretrain/sac", 1)[0] % 2**32,
         device="cpu",
         policy_kwargs=dict(
             one_hot_start=env.one_hot_slice.start,
@@ -142,50 +221,75 @@ def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedSAC, di
     model = _new_agent(config, env)
     summary: dict = {"sac_steps": 0}
     if "bc" in config.method:
-        data = collect_expert_data(env, config.expert_episodes, config.expert_noise, config.seed)
+        data = collect_expert_data(
+            env,
+            config.seeds("pretrain/expert-episodes", config.expert_episodes),
+            config.expert_noise,
+            noise_seed=config.seeds("pretrain/expert-noise", 1)[0],
+        )
         summary["bc_final_loss"] = behavioural_cloning(
-            model.actor, data, config.bc_epochs, seed=config.seed
+            model.actor, data, config.bc_epochs, seed=config.seeds("pretrain/bc-batches", 1)[0]
         )[-1]
     # Evaluation has its own env: training's keeps its current episode between learn() calls.
     eval_env = make_robotic_sequence(config.sequence, stages="pretrained")
-    success = stage_success(model.actor, eval_env, config.eval_episodes, seed=10_000 + config.seed)
+    evaluations = 0
+
+    def evaluate() -> list[float]:
+        nonlocal evaluations
+        first, evaluations = evaluations * config.eval_episodes, evaluations + 1
+        seeds = config.seeds("pretrain/evaluation", config.eval_episodes, first)
+        return stage_success(model.actor, eval_env, seeds)
+
+    success = evaluate()
     if "sac" in config.method:
         while min(success) < config.target_success and summary["sac_steps"] < config.sac_steps:
             steps = min(config.eval_every, config.sac_steps - summary["sac_steps"])
             model.learn(steps, reset_num_timesteps=False)
             summary["sac_steps"] += steps
-            success = stage_success(
-                model.actor, eval_env, config.eval_episodes, seed=10_000 + config.seed
-            )
+            success = evaluate()
     summary["stage_success"] = dict(zip(env.stage_names, success, strict=True))
     return model, summary
 
 
 def pretrain(config: PretrainConfig, cache: Path) -> Pretrained:
-    """The pre-trained agent of ``config``: from ``cache`` if complete there, else trained now."""
-    final = Path(cache) / config.key
-    if (final / "COMPLETE").is_file():
+    """The pre-trained agent of ``config``: from ``cache`` if whole there, else trained now.
+
+    One process builds a key at a time (a lock per key); another asking for it meanwhile waits,
+    then uses the finished entry. A damaged entry (files that do not match its ``COMPLETE``) is
+    rebuilt, with one line on stderr naming it.
+    """
+    cache = Path(cache)
+    key = config.key
+    final = cache / key
+    if not _damage(final):
         return Pretrained(final, config)
-    # One staging directory per process: matrix workers may pre-train the same config at once.
-    staging = Path(cache) / f".{config.key}.{os.getpid()}.partial"
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    try:
-        _build(config, staging)
-        if final.exists() and not (final / "COMPLETE").is_file():
-            shutil.rmtree(final)  # an earlier attempt died before completing
+    with file_lock(cache / f".{key}.lock"):
+        problems = _damage(final)
+        if not problems:  # another process built it while this one waited
+            return Pretrained(final, config)
+        if final.exists():
+            print(
+                f"forgetting-bench: rebuilding damaged pre-trained model {final} "
+                f"({'; '.join(problems)})",
+                file=sys.stderr,
+            )
+            shutil.rmtree(final)
+        # Under the lock, any other staging directory of this key is a killed builder's.
+        for stale in cache.glob(f".{key}.*.partial"):
+            shutil.rmtree(stale, ignore_errors=True)
+        staging = cache / f".{key}.{os.getpid()}.partial"
+        staging.mkdir()
         try:
+            _build(config, staging)
             staging.rename(final)
-        except OSError:
-            if not (final / "COMPLETE").is_file():  # not another worker's complete copy
-                raise
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
     return Pretrained(final, config)
 
 
 def _build(config: PretrainConfig, out: Path) -> None:
     start = time.perf_counter()
+    inputs = config.key_inputs()
     env = make_robotic_sequence(config.sequence, stages="pretrained")
     model, summary = _train(config, env)
     model.save(out / "model.zip")
@@ -193,19 +297,35 @@ def _build(config: PretrainConfig, out: Path) -> None:
     def act(obs: np.ndarray) -> np.ndarray:
         return model.predict(obs, deterministic=False)[0]
 
-    retained = collect_transitions(env, act, config.retained_episodes, seed=20_000 + config.seed)
-    retained.save(out / "transitions.npz")
+    seeds = config.seeds("pretrain/retained-episodes", config.retained_episodes)
+    collect_transitions(env, act, seeds).save(out / "transitions.npz")
     summary["wall_seconds"] = round(time.perf_counter() - start, 1)
-    (out / "config.json").write_text(json.dumps(asdict(config), indent=2, sort_keys=True))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
-    (out / "COMPLETE").write_text("")
+    summary["key"], summary["key_inputs"] = _digest(inputs), inputs
+    atomic_write_json(out / "config.json", asdict(config))
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(out / "COMPLETE", manifest(out, exclude={"COMPLETE"}))
+
+
+def _damage(path: Path) -> list[str]:
+    """What is wrong with the artefact directory ``path``: empty if its files are whole."""
+    try:
+        listed = json.loads((path / "COMPLETE").read_text())
+    except FileNotFoundError:
+        return ["COMPLETE: missing"]
+    except (OSError, ValueError) as error:
+        return [f"COMPLETE: unreadable ({error})"]
+    if not isinstance(listed, dict) or not set(FILES) <= set(listed):
+        return ["COMPLETE: not a manifest of the artefact's files"]
+    return verify(path, listed)
 
 
 def open_pretrained(path: Path) -> Pretrained:
-    """A complete artefact directory written by :func:`pretrain`."""
+    """A whole artefact directory written by :func:`pretrain`."""
     path = Path(path)
     if not (path / "COMPLETE").is_file():
         raise CheckpointError(f"{str(path)!r} is not a complete pre-trained model (no COMPLETE)")
+    if problems := _damage(path):
+        raise CheckpointError(f"damaged pre-trained model {str(path)!r}: {'; '.join(problems)}")
     try:
         config = PretrainConfig(**json.loads((path / "config.json").read_text()))
     except (OSError, ValueError, TypeError) as error:

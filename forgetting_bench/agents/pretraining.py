@@ -5,13 +5,16 @@ BC here fits the *deterministic* action tanh(μ(s)) to the clean expert action b
 on states visited with action noise (so the data covers the expert's own mistakes), and fits
 the log-std separately: a Gaussian NLL of the regression residual with μ and the trunk held
 fixed. BC leaves the critic untrained.
+
+Every function that plays episodes takes one seed per episode (``seeds``), so that a caller
+derives each from its run's seed (:func:`forgetting_bench.seeding.derive_seed`) instead of
+offsetting one seed arithmetically.
 """
 
 from __future__ import annotations
 
-import os
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -22,6 +25,7 @@ from torch.nn import functional as F
 from forgetting_bench.agents.networks import MultiHeadActor
 from forgetting_bench.errors import CheckpointError
 from forgetting_bench.regularisers.base import PretrainData
+from forgetting_bench.storage import atomic_write_arrays
 from forgetting_bench.testbeds.check import run_episode
 from forgetting_bench.testbeds.robotic_sequence import SequenceExpert
 from forgetting_bench.testbeds.stitched import StitchedEnv
@@ -62,9 +66,7 @@ class Transitions:
 
     def save(self, path: Path) -> None:
         """Write to ``path`` (``.npz``), atomically."""
-        tmp = path.with_name(f".{path.name}.tmp.npz")
-        np.savez_compressed(tmp, **{f.name: getattr(self, f.name) for f in fields(self)})
-        os.replace(tmp, path)
+        atomic_write_arrays(path, {f.name: getattr(self, f.name) for f in fields(self)})
 
     @classmethod
     def load(cls, path: Path) -> Transitions:
@@ -78,16 +80,15 @@ class Transitions:
 def collect_transitions(
     env: StitchedEnv,
     act: Callable[[np.ndarray], np.ndarray],
-    episodes: int,
-    seed: int = 0,
+    seeds: Sequence[int],
 ) -> Transitions:
-    """Play ``episodes`` episodes (seeded ``seed, seed + 1, ...``) choosing actions with
+    """Play one episode per seed of ``seeds`` (its ``reset`` seed) choosing actions with
     ``act(obs)``; record the transitions and the clean scripted-expert action at every state."""
     expert = SequenceExpert(env)
     rows: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next", "term", "expert")}
     success = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed + episode)
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
         done = False
         while not done:
             action = np.asarray(act(obs), dtype=np.float32)
@@ -110,18 +111,19 @@ def collect_transitions(
 
 
 def collect_expert_data(
-    env: StitchedEnv, episodes: int, noise_std: float = 0.1, seed: int = 0
+    env: StitchedEnv, seeds: Sequence[int], noise_std: float = 0.1, noise_seed: int = 0
 ) -> Transitions:
-    """Transitions of the scripted expert with Gaussian action noise of ``noise_std`` (the states
-    then cover the expert's own mistakes), labelled with its clean actions."""
+    """Transitions of the scripted expert, one episode per seed of ``seeds``, with Gaussian action
+    noise of ``noise_std`` drawn from a generator seeded ``noise_seed`` (the states then cover
+    the expert's own mistakes), labelled with its clean actions."""
     expert = SequenceExpert(env)
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(noise_seed)
 
     def noisy(obs: np.ndarray) -> np.ndarray:
         action = expert(obs)
         return np.clip(action + rng.normal(0.0, noise_std, action.shape), -1, 1)
 
-    return collect_transitions(env, noisy, episodes, seed)
+    return collect_transitions(env, noisy, seeds)
 
 
 def behavioural_cloning(
@@ -165,11 +167,11 @@ def behavioural_cloning(
 def stage_success(
     actor: MultiHeadActor,
     env: StitchedEnv,
-    episodes: int,
-    seed: int = 0,
+    seeds: Sequence[int],
     deterministic: bool = True,
 ) -> list[float]:
-    """Per-stage success of ``actor`` with each stage evaluated on its own (FPC's mode b)."""
+    """Per-stage success of ``actor`` with each stage evaluated on its own (FPC's mode b): the
+    fraction of the episodes solved, one episode per stage and seed of ``seeds``."""
 
     def act(obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -178,8 +180,8 @@ def stage_success(
     rates = []
     for k in range(len(env.stages)):
         wins = sum(
-            run_episode(env, act, seed + episode, start_stage=k, end_stage=k + 1)[0]["success"]
-            for episode in range(episodes)
+            run_episode(env, act, seed, start_stage=k, end_stage=k + 1)[0]["success"]
+            for seed in seeds
         )
-        rates.append(wins / episodes)
+        rates.append(wins / len(seeds))
     return rates

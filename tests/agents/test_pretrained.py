@@ -8,9 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from forgetting_bench.agents import pretrained
 from forgetting_bench.agents.pretrained import PretrainConfig, open_pretrained, pretrain
+from forgetting_bench.agents.sac import RegularisedSAC
 from forgetting_bench.errors import CheckpointError, ConfigError, UnknownNameError
 from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
+from forgetting_bench.testbeds.stitched import StitchedEnv
 
 TINY = PretrainConfig(
     sequence="drawer-pick", method="bc+sac", width=16, depth=1, expert_episodes=2, bc_epochs=2,
@@ -83,3 +86,58 @@ def test_configs_are_validated() -> None:
     with pytest.raises(ConfigError, match="invalid width=0"):
         PretrainConfig(width=0)
     assert PretrainConfig().key != PretrainConfig(seed=1).key
+
+
+def _seeds_of_a_build(
+    config: PretrainConfig, cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> list[int]:
+    """Every seed a pre-training uses: each episode's reset seed (expert data, evaluations, SAC's
+    training env, retained transitions), BC's batch seed and SAC's seed."""
+    used: list[int] = []
+    reset, set_seed, clone = (
+        StitchedEnv.reset,
+        RegularisedSAC.set_random_seed,
+        pretrained.behavioural_cloning,
+    )
+
+    def recording_reset(self, *, seed=None, options=None):
+        used.extend([] if seed is None else [seed])
+        return reset(self, seed=seed, options=options)
+
+    def recording_clone(*args, seed, **kwargs):
+        used.append(seed)
+        return clone(*args, seed=seed, **kwargs)
+
+    def recording_set_seed(self, seed=None):
+        used.append(seed)
+        return set_seed(self, seed)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(StitchedEnv, "reset", recording_reset)
+        patch.setattr(pretrained, "behavioural_cloning", recording_clone)
+        patch.setattr(RegularisedSAC, "set_random_seed", recording_set_seed)
+        pretrain(config, cache)
+    return used
+
+
+def test_config_seeds_share_no_episode_and_a_seed_gives_the_same_artefact(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # No arithmetic offsets: seed 1's episodes are not seed 0's shifted by one, nor do the
+    # evaluations or the retained episodes reuse the expert data's seeds. (200 SAC steps: its
+    # env is reset and seeded, no gradient step is taken.)
+    config = PretrainConfig(**{**TINY.__dict__, "sac_steps": 200, "eval_every": 200})
+    seeds = _seeds_of_a_build(config, tmp_path / "a", monkeypatch)
+    other = _seeds_of_a_build(PretrainConfig(**{**config.__dict__, "seed": 1}), tmp_path / "b",
+                              monkeypatch)  # fmt: skip
+    # 2 expert episodes, 2 evaluations, 1 retained, BC, SAC and its env (seeded alike)
+    assert len(seeds) == len(other) == 8
+    assert not set(seeds) & set(other)
+    assert len(set(seeds)) == 7 and sum(s >= 2**32 for s in seeds) == 6  # derived, 63 bits
+    # The same config seed gives the same artefact.
+    first, again = open_pretrained(tmp_path / "a" / config.key), pretrain(config, tmp_path / "c")
+    for name in ("observations", "actions", "expert_actions", "rewards"):
+        np.testing.assert_array_equal(
+            getattr(again.transitions(), name), getattr(first.transitions(), name)
+        )
+    assert again.summary["bc_final_loss"] == first.summary["bc_final_loss"]

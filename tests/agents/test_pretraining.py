@@ -23,7 +23,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def data(env):
-    return collect_expert_data(env, episodes=3, noise_std=0.2, seed=5)
+    return collect_expert_data(env, seeds=[5, 6, 7], noise_std=0.2, noise_seed=5)
 
 
 def test_the_dataset_holds_visited_states_with_clean_expert_labels(env, data) -> None:
@@ -40,8 +40,20 @@ def test_the_dataset_holds_visited_states_with_clean_expert_labels(env, data) ->
         )
     # The one-hot is that of pick-place's position in drawer-pick (stage 1 of 2).
     assert set(map(tuple, data.observations[:, env.one_hot_slice])) == {(0.0, 1.0)}
-    again = collect_expert_data(env, episodes=3, noise_std=0.2, seed=5)
+
+
+def test_each_episode_is_played_from_its_own_seed(env, data) -> None:
+    # Same seeds -> the same data; one episode per seed, and a seed's episode does not depend on
+    # the others (no ``seed + episode`` arithmetic).
+    again = collect_expert_data(env, seeds=[5, 6, 7], noise_std=0.2, noise_seed=5)
     np.testing.assert_array_equal(again.observations, data.observations)
+    np.testing.assert_array_equal(again.actions, data.actions)
+    swapped = collect_expert_data(env, seeds=[7, 5], noise_std=0.0)
+    starts = np.flatnonzero(np.r_[True, swapped.terminals[:-1]])  # every episode end terminates
+    assert len(starts) == len(swapped.episode_success) == 2
+    first_of_7, first_of_5 = swapped.observations[starts]
+    np.testing.assert_array_equal(first_of_5, data.observations[0])
+    assert not np.array_equal(first_of_7, first_of_5)
 
 
 def test_behavioural_cloning_fits_the_expert_actions(env, data) -> None:
@@ -60,8 +72,8 @@ def test_behavioural_cloning_fits_the_expert_actions(env, data) -> None:
     assert mse == pytest.approx(history[-1], rel=0.5)
     # The spread shrinks towards the (small) residual of the regression.
     assert float(log_std.mean()) < initial_log_std - 0.5
-    rates = stage_success(model.actor, env, episodes=1, seed=0)
-    assert len(rates) == 1 and 0 <= rates[0] <= 1
+    rates = stage_success(model.actor, env, seeds=[0, 1])
+    assert len(rates) == 1 and rates[0] in (0.0, 0.5, 1.0)  # one episode per seed
 
 
 def test_transitions_are_consistent_and_round_trip(env, data, tmp_path) -> None:
