@@ -124,7 +124,7 @@ class PretrainConfig:
     retained_episodes: int = 50
     """Episodes of the pre-trained policy whose transitions are kept for BC, EWC and EM."""
     seed: int = 0
-    """Seeds the networks, SAC, the data and the evaluations."""
+    """The seed every seed of the pre-training is derived from (see :data:`SEED_PURPOSES`)."""
 
     def __post_init__(self) -> None:
         load_sequence(self.sequence)
@@ -138,6 +138,7 @@ class PretrainConfig:
                 getattr(self, name) >= 1, f"invalid {name}={getattr(self, name)!r}; valid: >= 1"
             )
         require(self.sac_steps >= 0, f"invalid sac_steps={self.sac_steps!r}; valid: >= 0")
+        require(self.seed >= 0, f"invalid seed={self.seed!r}; valid: >= 0")
         require(self.expert_noise >= 0, f"invalid expert_noise={self.expert_noise!r}; valid: >= 0")
         require(0 < self.target_success <= 1, f"invalid target_success={self.target_success!r}")
 

@@ -85,6 +85,8 @@ def test_configs_are_validated() -> None:
         PretrainConfig(method="dagger")
     with pytest.raises(ConfigError, match="invalid width=0"):
         PretrainConfig(width=0)
+    with pytest.raises(ConfigError, match="invalid seed=-1"):
+        PretrainConfig(seed=-1)  # derive_seed takes seeds >= 0
     assert PretrainConfig().key != PretrainConfig(seed=1).key
 
 
