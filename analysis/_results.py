@@ -1,12 +1,15 @@
 """What every analysis script starts with: ``RESULTS_DIR [OUT_DIR]`` (OUT_DIR defaults to
-``RESULTS_DIR/analysis``), parsed, and the results directory loaded."""
+``RESULTS_DIR/analysis``), parsed, and the results directory loaded; what the report would say
+in its status (cells left out of the numbers, mixed provenance) goes to stderr."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from forgetting_bench.errors import ForgettingBenchError
 from forgetting_bench.report.results import Results, load_results
 
 
@@ -23,4 +26,12 @@ def results_and_out(
     if options is not None:
         options(parser)
     args = parser.parse_args()
-    return load_results(args.results), args.out or args.results / "analysis", args
+    try:
+        results = load_results(args.results)
+    except ForgettingBenchError as error:
+        sys.exit(f"error: {error}")
+    for run_id, reason in results.broken.items():
+        print(f"warning: broken cell {run_id} left out: {reason}", file=sys.stderr)
+    for note in results.notes:
+        print(f"warning: {note}", file=sys.stderr)
+    return results, args.out or args.results / "analysis", args

@@ -1,17 +1,23 @@
 """``forgetting-bench report``: a results directory -> a Markdown page with tables and figures.
 
 Everything is read from the run directories; the page links its files relatively, so a report
-directory can be moved or copied as a whole.
+directory can be moved or copied as a whole. The report is built in a staging directory beside
+its target and renamed into place once whole, so a failed build leaves the earlier report (or
+nothing), never half a report.
 """
 
 from __future__ import annotations
 
+import os
+import secrets
+import shutil
 from pathlib import Path
 
 import markdown
 import pandas as pd
 
-from forgetting_bench.experiment.rundir import atomic_write_text, now
+from forgetting_bench.errors import RunDirectoryError
+from forgetting_bench.experiment.rundir import now
 from forgetting_bench.report import figures, robotic
 from forgetting_bench.report.results import Results, load_results
 from forgetting_bench.report.tables import interval_table, write_table
@@ -22,24 +28,31 @@ from forgetting_bench.report.toys import (
     sweep_curves,
     sweep_summary,
 )
+from forgetting_bench.storage import atomic_write_text
 from forgetting_bench.testbeds.two_state_mdp import SCENARIOS, value_curve
 
-FIGURES, TABLES = "figures", "tables"
+FIGURES, TABLES, PAGE = "figures", "tables", "report.md"
 
 
-def _status(results: Results) -> list[str]:
+def _status(results: Results, settings: list[robotic.Setting]) -> list[str]:
     lines = [f"- complete cells: {len(results.runs)}"]
-    for label, ids in (
-        ("failed", list(results.failed)),
-        ("incomplete (killed or running)", results.incomplete),
-        ("missing (listed in matrix.json, never started)", results.missing),
-    ):
+    for label, ids, reasons in (
+        ("broken (marked complete, but files damaged or unreadable)", list(results.broken),
+         results.broken),
+        ("failed", list(results.failed), results.failed),
+        ("incomplete (killed or running)", results.incomplete, {}),
+        ("missing (listed in matrix.json, never started)", results.missing, {}),
+    ):  # fmt: skip
         if ids:
             lines.append(f"- {label}: {len(ids)} — not in the numbers below")
-            lines += [
-                f"  - `{i}`" + (f": {results.failed[i]}" if i in results.failed else "")
-                for i in ids
-            ]
+            lines += [f"  - `{i}`" + (f": {reasons[i]}" if i in reasons else "") for i in ids]
+    lines += [f"- warning: {note}" for note in results.notes]
+    unpaired = [s.name for s in settings if s.reference is None]
+    if unpaired:
+        lines.append(
+            f"- warning: robotic settings without a scratch reference: {len(unpaired)} — no "
+            "forward transfer (their rows show —): " + ", ".join(f"`{n}`" for n in unpaired)
+        )
     return lines
 
 
@@ -122,35 +135,44 @@ def _apple_section(results: Results, out: Path) -> list[str]:
     return lines
 
 
-def _robotic_section(results: Results, out: Path) -> list[str]:
-    settings = robotic.find_settings(results)
+def _robotic_section(results: Results, settings: list[robotic.Setting], out: Path) -> list[str]:
     if not settings:
         return []
     lines = [
         "## RoboticSequence (FPC §3)",
         "",
         "Success of the whole sequence and of each stage evaluated on its own (the env started "
-        "at that stage), mean over seeds with 90% bootstrap CIs. Forward transfer is against "
-        "`scratch` in the same setting: (AUC − AUC_scratch) / (1 − AUC_scratch) of success "
-        "over fine-tuning; 0 is no better than training from scratch, 1 is solved from the "
-        "start, negative is worse than scratch.",
+        "at that stage), mean over seeds with 90% bootstrap CIs. The whole sequence's success is "
+        "FPC's, the fraction of its stages solved (mean over episodes); the fraction of episodes "
+        "that solved every stage is shown beside it. Forward transfer is against each setting's "
+        "`scratch` reference (below): (AUC − AUC_scratch) / (1 − AUC_scratch) of success over "
+        "fine-tuning; 0 is no better than training from scratch, 1 is solved from the start, "
+        "negative is worse than scratch, — is no reference to compare with.",
         "",
+        "### Forward-transfer references",
+        "",
+        "A setting is measured against the scratch runs on the same sequence that differ from it "
+        "only in parameters a scratch run does not depend on.",
+        "",
+        *_table_block(robotic.reference_table(settings), out, "robotic_references"),
     ]
-    transfer = robotic.transfer_table(results, settings)
+    transfer = robotic.sequence_transfer_table(results, settings)
     per_stage = robotic.stage_transfer_table(results, settings)
-    if len(transfer):
-        lines += [
-            "### Forward transfer, whole sequence (FPC Table 4's shape)",
-            "",
-            *_table_block(
-                interval_table(transfer, "setting", "method"), out, "robotic_forward_transfer"
-            ),
-            "### Forward transfer per stage (FPC Table 5's shape)",
-            "",
-            *_table_block(
-                interval_table(per_stage, "setting", "method"), out, "robotic_stage_transfer"
-            ),
-        ]
+    lines += [
+        "### Forward transfer, whole sequence (FPC Table 4's shape)",
+        "",
+        f"Two rows per setting: `{robotic.WHOLE_SEQUENCE['success']}` is FPC's measure, "
+        f"`{robotic.WHOLE_SEQUENCE['all_solved']}` the stricter one.",
+        "",
+        *_table_block(
+            interval_table(transfer, "setting", "method"), out, "robotic_forward_transfer"
+        ),
+        "### Forward transfer per stage (FPC Table 5's shape)",
+        "",
+        *_table_block(
+            interval_table(per_stage, "setting", "method"), out, "robotic_stage_transfer"
+        ),
+    ]
     forgetting = robotic.forgetting_table(results, settings)
     if len(forgetting):
         lines += [
@@ -164,8 +186,9 @@ def _robotic_section(results: Results, out: Path) -> list[str]:
                 interval_table(forgetting, "setting", "method"), out, "robotic_forgetting"
             ),
         ]
+    fpc = transfer[transfer["quantity"] == "success"]
     for index, setting in enumerate(settings):
-        lines += _setting_figures(results, setting, index, transfer, per_stage, out)
+        lines += _setting_figures(results, setting, index, fpc, per_stage, out)
     return lines
 
 
@@ -190,9 +213,11 @@ def _setting_figures(
         f"robotic_curves_{index}.png",
         f"success curves of {setting.name}",
     )
-    if len(transfer) and (transfer["setting"] == setting.name).any():
+    if setting.reference is not None:
         bars = pd.concat([
-            transfer[transfer["setting"] == setting.name].assign(group="whole sequence"),
+            transfer[transfer["setting"].str.startswith(f"{setting.name} · ")].assign(
+                group="whole sequence"
+            ),
             per_stage[per_stage["setting"].str.startswith(f"{setting.name} · ")].assign(
                 group=lambda t: t["stage"]
             ),
@@ -223,29 +248,81 @@ def _setting_figures(
 
 def build_report(results_dir: Path, out: Path | None = None) -> Path:
     """Write ``report.md`` (and the same page as ``report.html``), with its ``figures/`` and
-    ``tables/``, for ``results_dir``.
+    ``tables/``, for ``results_dir``; returns the page's path.
 
-    ``out`` defaults to ``results_dir/report``; returns the page's path.
+    ``out`` defaults to ``results_dir/report``. It is replaced only once the new report is whole,
+    and only if it is an earlier report (or empty): :class:`RunDirectoryError` if it is a file,
+    a directory of other files, or cannot be written.
     """
     results = load_results(results_dir)
     out = Path(out) if out is not None else Path(results_dir) / "report"
-    out.mkdir(parents=True, exist_ok=True)
+    staging = _staging(out)
+    try:
+        _write(results, Path(results_dir), staging)
+        _replace(staging, out)
+    except OSError as error:
+        raise RunDirectoryError(f"cannot write the report to {out}: {_reason(error)}") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return out / PAGE
+
+
+def _reason(error: OSError) -> str:
+    return error.strerror or str(error)
+
+
+def _staging(out: Path) -> Path:
+    """A fresh directory beside ``out`` to build the report in, once ``out`` is known to be a
+    place a report may go."""
+    if out.exists() and not out.is_dir():
+        raise RunDirectoryError(f"cannot write the report to {out}: it is a file, not a directory")
+    if out.is_dir() and any(out.iterdir()) and not (out / PAGE).is_file():
+        raise RunDirectoryError(
+            f"cannot write the report to {out}: it holds other files and no {PAGE}, and only "
+            "an earlier report is replaced; give an empty or new directory"
+        )
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        # Not mkdtemp: its 0700 would become the report's mode; mkdir honours the umask.
+        staging = out.parent / f".{out.name}.staging-{os.getpid()}-{secrets.token_hex(4)}"
+        staging.mkdir()
+        return staging
+    except OSError as error:
+        raise RunDirectoryError(f"cannot write the report to {out}: {_reason(error)}") from None
+
+
+def _replace(staging: Path, out: Path) -> None:
+    """Rename ``staging`` to ``out``; an earlier report there is moved aside first, put back if
+    the rename fails, and removed after."""
+    if not out.exists():
+        os.rename(staging, out)
+        return
+    old = staging.with_name(staging.name + ".old")
+    os.rename(out, old)
+    try:
+        os.rename(staging, out)
+    except OSError:
+        os.rename(old, out)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _write(results: Results, results_dir: Path, out: Path) -> None:
+    settings = robotic.find_settings(results)
     lines = [
         "# forgetting-bench report",
         "",
-        f"Results directory `{Path(results_dir).name}`, built {now()}.",
+        f"Results directory `{results_dir.name}`, built {now()}.",
         "",
-        *_status(results),
+        *_status(results, settings),
         "",
         *_mdp_section(results, out),
         *_apple_section(results, out),
-        *_robotic_section(results, out),
+        *_robotic_section(results, settings, out),
     ]
-    page = out / "report.md"
     text = "\n".join(lines).rstrip() + "\n"
-    atomic_write_text(page, text)
+    atomic_write_text(out / PAGE, text)
     atomic_write_text(out / "report.html", _html(text))
-    return page
 
 
 def _html(markdown_text: str) -> str:

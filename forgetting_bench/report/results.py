@@ -1,22 +1,42 @@
-"""Reading a results directory: which cells are complete, failed, incomplete or missing."""
+"""Reading a results directory: which cells are complete, broken, failed, incomplete or missing.
+
+A cell enters the numbers only when it is marked complete, the files its ``COMPLETE`` vouches for
+are whole (:meth:`~forgetting_bench.experiment.rundir.RunDirectory.damage`) and every file parses
+as the run-directory contract says (``docs/run-directory.md``); any other marked-complete cell is
+*broken*, and the report lists it with the reason instead of using or dropping it silently.
+"""
 
 from __future__ import annotations
 
+import csv
+import io
 import json
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
-from forgetting_bench.errors import RunDirectoryError
-from forgetting_bench.experiment.rundir import CELLS, MATRIX, RunDirectory
+from forgetting_bench.errors import ForgettingBenchError, RunDirectoryError
+from forgetting_bench.experiment.rundir import (
+    CELLS,
+    CONFIG,
+    ERROR,
+    MATRIX,
+    METRICS,
+    RUN,
+    SUMMARY,
+    RunDirectory,
+)
+from forgetting_bench.testbeds.sequences import TaskSequence, load_sequence
 
 
 @dataclass
 class Results:
     """The cells of one results directory.
 
-    ``runs`` has one row per complete cell: ``run_id, testbed, method, seed``, one column per
+    ``runs`` has one row per usable cell: ``run_id, testbed, method, seed``, one column per
     parameter (``param.<name>``) and one per summary value (``summary.<name>``).
     """
 
@@ -24,15 +44,49 @@ class Results:
     runs: pd.DataFrame
     failed: dict[str, str] = field(default_factory=dict)
     """run id -> last line of its error."""
+    broken: dict[str, str] = field(default_factory=dict)
+    """run id -> why a cell marked complete cannot be used (damaged or unreadable files)."""
     incomplete: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
     """Cells that matrix.json lists but that have no run directory."""
+    configs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """run id -> the cell's ``config.json``, of every usable cell."""
+    sequences: dict[str, TaskSequence] = field(default_factory=dict)
+    """run id -> the task sequence the cell ran (as it recorded it), for cells with a sequence."""
+    notes: list[str] = field(default_factory=list)
+    """Warnings about how the cells were read, for the report's status list."""
+    tables: dict[str, pd.DataFrame] = field(default_factory=dict, repr=False)
+    """run id -> its parsed ``metrics.csv`` (checked once, when loaded)."""
 
     def metrics(self, run_id: str) -> pd.DataFrame:
-        return RunDirectory(self.root, run_id).metrics()
+        return self.tables[run_id]
 
     def of(self, testbed: str) -> pd.DataFrame:
         return self.runs[self.runs["testbed"] == testbed] if len(self.runs) else self.runs
+
+
+class BrokenCellError(RunDirectoryError):
+    """A cell marked complete whose files are damaged or do not follow the contract."""
+
+
+@dataclass(frozen=True)
+class _Cell:
+    config: dict[str, Any]
+    summary: dict[str, Any]
+    system: dict[str, Any]
+    metrics: pd.DataFrame
+
+
+# Columns that older versions wrote under other meanings, by testbed: (old names -> new names,
+# what the report says about it). Until the rename, robotic `success` was "every stage solved"
+# and `score` the fraction of stages solved (FPC's whole-sequence success).
+_RENAMED = {
+    "robotic": (
+        {"success": "all_solved", "score": "success"},
+        "written before `success` meant the fraction of stages solved: their `score` is read as "
+        "`success` and their `success` as `all_solved`",
+    ),
+}
 
 
 def load_results(root: Path) -> Results:
@@ -43,41 +97,176 @@ def load_results(root: Path) -> Results:
             f"{str(root)!r} is not a results directory (no {CELLS}/ inside); "
             "give the --out directory of `forgetting-bench run`"
         )
-    rows, failed, incomplete = [], {}, []
+    results = Results(root, pd.DataFrame())
+    rows, systems, renamed, fallback = [], {}, [], Counter()
     for path in sorted((root / CELLS).iterdir()):
         if not path.is_dir():
             continue
         run_dir = RunDirectory(root, path.name)
-        if run_dir.complete:
-            config, summary = run_dir.config(), run_dir.summary()
-            rows.append(
-                {
-                    "run_id": path.name,
-                    "testbed": config["testbed"],
-                    "method": config["method"],
-                    "seed": config["seed"],
-                    **{f"param.{k}": v for k, v in config["params"].items()},
-                    **{
-                        f"summary.{k}": v
-                        for k, v in summary.items()
-                        if not isinstance(v, dict | list)
-                    },
-                }
-            )
-        elif run_dir.failed:
-            lines = (path / "error.txt").read_text(encoding="utf-8").strip().splitlines()
-            failed[path.name] = lines[-1] if lines else "(empty error.txt)"
-        else:
-            incomplete.append(path.name)
-    missing: list[str] = []
-    if (root / MATRIX).is_file():
+        if not run_dir.marked_complete:
+            if (path / ERROR).is_file():
+                results.failed[path.name] = _last_line(path / ERROR)
+            else:
+                results.incomplete.append(path.name)
+            continue
         try:
-            listed = [c["run_id"] for c in json.loads((root / MATRIX).read_text())["cells"]]
-        except (OSError, ValueError, KeyError, TypeError) as error:
-            raise RunDirectoryError(f"corrupt {root / MATRIX}: {error}") from None
-        present = {r["run_id"] for r in rows} | set(failed) | set(incomplete)
-        missing = [r for r in listed if r not in present]
-    return Results(root, pd.DataFrame(rows), failed, incomplete, missing)
+            cell = _read_cell(run_dir)
+            sequence, recorded = _sequence(cell.config)
+        except BrokenCellError as error:
+            results.broken[path.name] = str(error)
+            continue
+        metrics = cell.metrics
+        old = _RENAMED.get(cell.config["testbed"], ({}, ""))[0]
+        if old and set(old) <= set(metrics) and not (set(old.values()) - set(old)) & set(metrics):
+            metrics = metrics.rename(columns=old)
+            renamed.append(path.name)
+        if sequence is not None:
+            results.sequences[path.name] = sequence
+            if not recorded:
+                fallback[(sequence.name, sequence.version)] += 1
+        results.configs[path.name] = cell.config
+        results.tables[path.name] = metrics
+        systems[path.name] = cell.system
+        rows.append({
+            "run_id": path.name,
+            "testbed": cell.config["testbed"],
+            "method": cell.config["method"],
+            "seed": cell.config["seed"],
+            **{f"param.{k}": v for k, v in cell.config["params"].items()},
+            **{f"summary.{k}": v for k, v in cell.summary.items()
+               if not isinstance(v, dict | list)},
+        })  # fmt: skip
+    results.runs = pd.DataFrame(rows)
+    if renamed:
+        testbeds = sorted({results.configs[r]["testbed"] for r in renamed})
+        results.notes.append(
+            f"{len(renamed)} {'/'.join(testbeds)} cells were "
+            + "; ".join(_RENAMED[t][1] for t in testbeds)
+        )
+    for (name, version), count in sorted(fallback.items()):
+        results.notes.append(
+            f"{count} cells ran sequence `{name}` without recording it (written before cells "
+            f"recorded their resolved sequence): their stages are taken from today's "
+            f"`sequences/{name}.toml` (version {version}), which may not be what they ran"
+        )
+    results.notes += provenance_notes(systems)
+    results.missing = _missing(root, set(results.tables) | set(results.failed)
+                               | set(results.broken) | set(results.incomplete))  # fmt: skip
+    return results
+
+
+def _last_line(path: Path) -> str:
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
+    except OSError as error:
+        return f"(unreadable {path.name}: {error.strerror})"
+    return lines[-1] if lines else f"(empty {path.name})"
+
+
+def _missing(root: Path, present: set[str]) -> list[str]:
+    if not (root / MATRIX).is_file():
+        return []
+    try:
+        listed = [c["run_id"] for c in json.loads((root / MATRIX).read_text())["cells"]]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise RunDirectoryError(f"corrupt {root / MATRIX}: {error}") from None
+    return [r for r in listed if r not in present]
+
+
+def _read_cell(run_dir: RunDirectory) -> _Cell:
+    """The files of a cell marked complete, checked; :class:`BrokenCellError` with the first
+    reason it cannot be used."""
+    damage = run_dir.damage()
+    if damage:
+        raise BrokenCellError("; ".join(damage))
+    config, summary, run = (_json(run_dir.path / name) for name in (CONFIG, SUMMARY, RUN))
+    if not (
+        isinstance(config, dict)
+        and all(isinstance(config.get(k), str) for k in ("testbed", "method"))
+        and isinstance(config.get("seed"), int)
+        and isinstance(config.get("params"), dict)
+    ):
+        raise BrokenCellError(
+            f"{CONFIG} is not a cell record (an object with testbed, method, seed and params)"
+        )
+    if not isinstance(summary, dict):
+        raise BrokenCellError(f"{SUMMARY} is not an object")
+    system = run.get("system") if isinstance(run, dict) else None
+    return _Cell(config, summary, system if isinstance(system, dict) else {}, _metrics(run_dir))
+
+
+def _json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as error:
+        raise BrokenCellError(f"cannot read {path.name}: {error}") from None
+
+
+def _metrics(run_dir: RunDirectory) -> pd.DataFrame:
+    """``metrics.csv`` parsed strictly: a header starting with ``step``, every row whole (as many
+    fields as the header, the file ending in a newline), numbers only, steps increasing."""
+    try:
+        text = (run_dir.path / METRICS).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise BrokenCellError(f"cannot read {METRICS}: {error}") from None
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows or not rows[0] or rows[0][0] != "step":
+        raise BrokenCellError(f"{METRICS} does not start with a header whose first column is step")
+    if len(rows) < 2:
+        raise BrokenCellError(f"{METRICS} has a header and no rows")
+    short = [i for i, row in enumerate(rows[1:], start=2) if len(row) != len(rows[0])]
+    if short or not text.endswith("\n"):
+        where = f"line {short[0]}" if short else "its last line"
+        raise BrokenCellError(f"{METRICS} is truncated or malformed ({where} is not a whole row)")
+    table = pd.read_csv(io.StringIO(text))
+    for column in table.columns:
+        if not pd.api.types.is_numeric_dtype(table[column]):
+            raise BrokenCellError(f"{METRICS} column {column!r} holds text, not numbers")
+    if (table["step"].diff().dropna() <= 0).any():
+        raise BrokenCellError(f"{METRICS}: steps are not increasing")
+    return table
+
+
+def _sequence(config: dict[str, Any]) -> tuple[TaskSequence | None, bool]:
+    """The sequence a cell ran and whether it recorded it (``resolved.sequence`` of its
+    ``config.json``); today's sequence file of the same name for cells that did not."""
+    resolved = config.get("resolved")
+    recorded = resolved.get("sequence") if isinstance(resolved, dict) else None
+    if recorded is not None:
+        try:
+            return TaskSequence(
+                str(recorded["name"]), int(recorded["version"]), "",
+                tuple(map(str, recorded["stages"])), tuple(map(str, recorded["pretrained"])),
+            ), True  # fmt: skip
+        except (KeyError, TypeError, ValueError) as error:
+            raise BrokenCellError(
+                f"{CONFIG}: resolved.sequence is malformed ({type(error).__name__}: {error})"
+            ) from None
+    name = config["params"].get("sequence")
+    if name is None:
+        return None, False
+    try:
+        return load_sequence(str(name)), False
+    except ForgettingBenchError as error:
+        raise BrokenCellError(
+            f"{CONFIG} records no resolved sequence, and today's sequences do not have it: {error}"
+        ) from None
+
+
+def provenance_notes(systems: dict[str, dict[str, Any]]) -> list[str]:
+    """Warnings when the cells (run id -> ``run.json``'s ``system``) come from different git
+    commits or different code (the package's source fingerprint)."""
+    notes = []
+    for key, what in (("git_commit", "git commits"), ("code", "code fingerprints")):
+        counts = Counter(str(s.get(key)) if s.get(key) is not None else None
+                         for s in systems.values())  # fmt: skip
+        if len(counts) > 1:
+            listed = ", ".join(
+                f"`{value}` ({count} cells)" if value is not None else f"none recorded ({count})"
+                for value, count in sorted(counts.items(), key=lambda kv: (-kv[1], str(kv[0])))
+            )
+            notes.append(f"the cells come from {len(counts)} different {what}: {listed}")
+    return notes
 
 
 def param_columns(runs: pd.DataFrame) -> list[str]:

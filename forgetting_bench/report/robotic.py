@@ -1,37 +1,64 @@
 """Numbers behind the RoboticSequence tables and figures (computing only; plotting is figures.py).
 
-A *setting* is a set of complete ``robotic`` runs that share every parameter: methods are
-compared within a setting, and ``scratch`` there is the forward-transfer baseline (FPC App. D:
-FT = (AUC − AUC_b) / (1 − AUC_b), AUC_b the mean AUC of the from-scratch runs). Every table is
-tidy (``mean, low, high``: mean over seeds with its 90% percentile bootstrap interval) until
+A *setting* is a set of complete ``robotic`` runs that share every parameter and the recorded
+task sequence: methods are compared within a setting. Its forward-transfer *reference* is paired
+explicitly: the ``scratch`` runs on the same sequence that differ from the setting only in
+parameters a scratch run does not depend on (``SCRATCH_IGNORES`` of
+:mod:`forgetting_bench.experiment.robotic`, e.g. ``reset_last_layer`` or BC's ``memory``) — its
+own scratch runs when it has them (FPC App. D: FT = (AUC − AUC_b) / (1 − AUC_b), AUC_b the mean
+AUC of the reference runs). A setting without one keeps its rows, with no number. Every table
+is tidy (``mean, low, high``: mean over seeds with its 90% percentile bootstrap interval) until
 :func:`forgetting_bench.report.tables.interval_table` pivots it into FPC's shape.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import re
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from forgetting_bench.errors import RunDirectoryError
+from forgetting_bench.experiment.robotic import SCRATCH_IGNORES
 from forgetting_bench.experiment.rundir import RunDirectory
 from forgetting_bench.metrics.bootstrap import bootstrap_ci
 from forgetting_bench.metrics.transfer import auc, forward_transfer
-from forgetting_bench.report.results import Results, param_columns
-from forgetting_bench.testbeds.sequences import TaskSequence, load_sequence
+from forgetting_bench.report.results import Results
+from forgetting_bench.testbeds.sequences import TaskSequence
+
+WHOLE_SEQUENCE = {
+    "success": "stages solved / N (FPC)",
+    "all_solved": "all stages solved",
+}
+"""The whole sequence's success quantities (``metrics.csv`` columns) and their row labels: FPC's
+(the fraction of the stages solved, mean over episodes) and the stricter every-stage-solved."""
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The scratch runs a setting's forward transfer is measured against."""
+
+    setting: str
+    """The setting they belong to (the setting itself when it has scratch runs)."""
+    run_ids: tuple[str, ...]
+    differs: tuple[str, ...]
+    """The parameters in which they differ from the setting (all in ``SCRATCH_IGNORES``)."""
 
 
 @dataclass(frozen=True)
 class Setting:
-    """The runs of one parameter combination, all methods and seeds."""
+    """The runs of one parameter combination and sequence, all methods and seeds."""
 
     name: str
     runs: pd.DataFrame
-
-    @property
-    def sequence(self) -> TaskSequence:
-        return load_sequence(str(self.runs["param.sequence"].iloc[0]))
+    sequence: TaskSequence
+    """The sequence the runs recorded (``config.json``'s ``resolved.sequence``)."""
+    params: dict[str, Any]
+    reference: Reference | None = None
 
     def run_ids(self, method: str) -> list[str]:
         return self.runs[self.runs["method"] == method].sort_values("seed")["run_id"].tolist()
@@ -41,29 +68,98 @@ class Setting:
         order = {"scratch": 0, "finetune": 1}
         return sorted(self.runs["method"].unique(), key=lambda m: (order.get(m, 2), m))
 
+    @property
+    def compared(self) -> dict[str, list[str]]:
+        """Curve label -> run ids: every method, and the reference's scratch runs when they
+        come from another setting."""
+        compared = {method: self.run_ids(method) for method in self.methods}
+        if self.reference is not None and "scratch" not in compared:
+            compared = {"scratch (reference)": list(self.reference.run_ids), **compared}
+        return compared
+
+
+def _sequence_key(sequence: TaskSequence) -> tuple:
+    return sequence.name, sequence.version, sequence.stages, sequence.pretrained
+
+
+def _sort_key(values: list[Any]) -> list[tuple[int, Any]]:
+    return [(0, v) if isinstance(v, int | float) else (1, str(v)) for v in values]
+
 
 def find_settings(results: Results) -> list[Setting]:
+    """The settings of the complete robotic runs, each paired with its reference."""
     runs = results.of("robotic")
     if not len(runs):
         return []
-    columns = param_columns(runs)
-    varying = [c for c in columns if runs[c].nunique() > 1]
-    groups = runs.groupby(varying, sort=True) if varying else [((), runs)]
+    groups: dict[str, list[str]] = {}
+    for run_id in runs["run_id"]:
+        params, sequence = results.configs[run_id]["params"], results.sequences[run_id]
+        key = json.dumps([params, _sequence_key(sequence)], sort_keys=True)
+        groups.setdefault(key, []).append(run_id)
+    members = [
+        (results.configs[ids[0]]["params"], results.sequences[ids[0]], ids)
+        for ids in groups.values()
+    ]
+    described = [dict(params) for params, _, _ in members]
+    for shown, (_, sequence, _) in zip(described, members, strict=True):
+        if len({_sequence_key(q) for _, q, _ in members if q.name == sequence.name}) > 1:
+            shown["sequence"] = f"{sequence.name} (version {sequence.version})"
+    keys = list(dict.fromkeys(k for shown in described for k in shown))
+    varying = [k for k in keys if len({json.dumps(d.get(k)) for d in described}) > 1]
     settings = []
-    for key, group in groups:
-        key = key if isinstance(key, tuple) else (key,)
-        label = ", ".join(
-            f"{c.removeprefix('param.')}={v}" for c, v in zip(varying, key, strict=True)
-        )
-        settings.append(Setting(label or str(group["param.sequence"].iloc[0]), group))
-    return settings
+    for shown, (params, sequence, ids) in zip(described, members, strict=True):
+        label = ", ".join(f"{k}={shown.get(k)}" for k in varying) or sequence.name
+        settings.append(Setting(label, runs[runs["run_id"].isin(ids)], sequence, params))
+    settings.sort(key=lambda s: _sort_key([s.params.get(k) for k in varying]))
+    return [dataclasses.replace(s, reference=_reference(s, settings)) for s in settings]
+
+
+def _reference(setting: Setting, settings: list[Setting]) -> Reference | None:
+    """The scratch runs ``setting`` is measured against: of the settings with scratch runs on
+    the same sequence that differ from it only in ``SCRATCH_IGNORES``, the one that differs in
+    the fewest parameters (itself if it has scratch runs), ties broken by name."""
+    candidates = []
+    for other in settings:
+        if "scratch" not in other.methods or other.sequence != setting.sequence:
+            continue
+        names = setting.params.keys() | other.params.keys()
+        differs = tuple(sorted(k for k in names if setting.params.get(k) != other.params.get(k)))
+        if set(differs) <= SCRATCH_IGNORES:
+            candidates.append((len(differs), other.name, other, differs))
+    if not candidates:
+        return None
+    _, name, other, differs = min(candidates, key=lambda c: c[:2])
+    return Reference(name, tuple(other.run_ids("scratch")), differs)
+
+
+def reference_table(settings: list[Setting]) -> pd.DataFrame:
+    """One row per setting: which scratch runs its forward transfer is measured against."""
+    rows = []
+    for setting in settings:
+        ref = setting.reference
+        if ref is None:
+            text = (
+                "**none**: no scratch run on this sequence differs from it only in "
+                + ", ".join(sorted(SCRATCH_IGNORES))
+                + " — no forward transfer"
+            )
+        elif ref.setting == setting.name:
+            text = f"its own scratch runs ({len(ref.run_ids)} seeds)"
+        else:
+            text = (
+                f"the scratch runs of `{ref.setting}` ({len(ref.run_ids)} seeds; they differ only "
+                f"in {', '.join(ref.differs)}, which a scratch run does not depend on)"
+            )
+        rows.append({"setting": setting.name, "forward-transfer reference": text})
+    return pd.DataFrame(rows)
 
 
 def curves(results: Results, setting: Setting, metric: str, seed: int = 0) -> pd.DataFrame:
-    """Tidy ``method, step, mean, low, high`` of ``metric`` over seeds (90% bootstrap)."""
+    """Tidy ``method, step, mean, low, high`` of ``metric`` over seeds (90% bootstrap), for
+    every curve of :attr:`Setting.compared`."""
     rows = []
-    for method in setting.methods:
-        tables = [results.metrics(r) for r in setting.run_ids(method)]
+    for method, run_ids in setting.compared.items():
+        tables = [results.metrics(r) for r in run_ids]
         steps = tables[0]["step"].to_numpy()
         stacked = np.stack([t[metric].to_numpy(float) for t in tables if len(t) == len(steps)])
         iv = bootstrap_ci(stacked, seed=seed)
@@ -73,8 +169,14 @@ def curves(results: Results, setting: Setting, metric: str, seed: int = 0) -> pd
 
 
 def success_panels(results: Results, setting: Setting) -> dict[str, pd.DataFrame]:
-    """:func:`curves` of the whole sequence's success and of every stage's own, by panel title."""
-    panels = {"whole sequence": curves(results, setting, "success")}
+    """:func:`curves` of the whole sequence's success quantities (:data:`WHOLE_SEQUENCE`) and of
+    every stage's own, by panel title."""
+    recorded = set.intersection(*(set(results.metrics(r)) for r in setting.runs["run_id"]))
+    panels = {
+        f"whole sequence: {label}": curves(results, setting, metric)
+        for metric, label in WHOLE_SEQUENCE.items()
+        if metric in recorded
+    }
     panels |= {
         f"stage {k}: {stage}": curves(results, setting, f"stage{k}")
         for k, stage in enumerate(setting.sequence.stages)
@@ -85,24 +187,52 @@ def success_panels(results: Results, setting: Setting) -> dict[str, pd.DataFrame
 def transfer_table(
     results: Results, settings: list[Setting], metric: str = "success", seed: int = 0
 ) -> pd.DataFrame:
-    """Tidy ``setting, method, mean, low, high``: forward transfer of ``metric`` against
-    ``scratch`` per seed, bootstrapped over seeds; settings without a scratch run are left out."""
+    """Tidy ``setting, method, seeds, mean, low, high, reference``: forward transfer of
+    ``metric`` against the setting's reference per seed, bootstrapped over seeds. A setting
+    without a reference keeps its rows, with NaN numbers (shown as "—")."""
     rows = []
     for setting in settings:
-        aucs = {}
+        ref = setting.reference
+        baseline = (
+            float(np.mean([_auc(results, r, metric) for r in ref.run_ids]))
+            if ref is not None
+            else np.nan
+        )
         for method in setting.methods:
-            runs = setting.run_ids(method)
-            aucs[method] = np.array([auc(m["step"], m[metric]) for m in map(results.metrics, runs)])
-        if "scratch" not in aucs:
-            continue
-        baseline = float(aucs["scratch"].mean())
-        for method, values in aucs.items():
-            iv = bootstrap_ci(forward_transfer(values, baseline), seed=seed)
+            values = np.array([_auc(results, r, metric) for r in setting.run_ids(method)])
             rows.append({
                 "setting": setting.name, "method": method, "seeds": len(values),
-                "mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high),
+                **_interval(forward_transfer(values, baseline), seed),
+                "reference": ref.setting if ref is not None else None,
             })  # fmt: skip
     return pd.DataFrame(rows)
+
+
+def _interval(values: np.ndarray, seed: int) -> dict[str, float]:
+    """``mean, low, high`` of ``values[seed]`` (90% bootstrap); NaN unless every value is finite
+    (a missing reference or summary value leaves a gap, not a mean of the rest)."""
+    if not np.isfinite(values).all():
+        return dict.fromkeys(("mean", "low", "high"), np.nan)
+    iv = bootstrap_ci(values, seed=seed)
+    return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+
+
+def _auc(results: Results, run_id: str, metric: str) -> float:
+    metrics = results.metrics(run_id)
+    return float(auc(metrics["step"], metrics[metric])) if metric in metrics else np.nan
+
+
+def sequence_transfer_table(
+    results: Results, settings: list[Setting], seed: int = 0
+) -> pd.DataFrame:
+    """:func:`transfer_table` of each whole-sequence quantity (:data:`WHOLE_SEQUENCE`), two rows
+    per setting labelled ``setting · quantity``, with a ``quantity`` column (the metric)."""
+    tables = []
+    for setting in settings:
+        for metric, label in WHOLE_SEQUENCE.items():
+            table = transfer_table(results, [setting], metric, seed)
+            tables.append(table.assign(setting=f"{setting.name} · {label}", quantity=metric))
+    return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
 
 
 def stage_transfer_table(results: Results, settings: list[Setting], seed: int = 0) -> pd.DataFrame:
@@ -137,29 +267,43 @@ def forgetting_table(results: Results, settings: list[Setting], seed: int = 0) -
             for key, label in FORGETTING.items():
                 column = f"summary.stage{k}_{key}"
                 for method in setting.methods:
-                    values = setting.runs[setting.runs["method"] == method][column]
-                    iv = bootstrap_ci(values.to_numpy(float), seed=seed)
+                    runs = setting.runs[setting.runs["method"] == method]
+                    values = runs[column] if column in runs else np.full(len(runs), np.nan)
                     rows.append({
                         "setting": f"{setting.name} · {stage} · {label}", "method": method,
-                        "mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high),
+                        **_interval(np.asarray(values, float), seed),
                     })  # fmt: skip
     return pd.DataFrame(rows)
 
 
 def cka_curves(results: Results, setting: Setting) -> pd.DataFrame:
     """Tidy ``method, network, layer, step, cka``: linear CKA against the pre-trained networks,
-    mean over seeds, for every recorded layer (``network`` is ``actor`` or ``critic``)."""
+    mean over seeds, for every recorded layer. ``cka/<network>.layer<j>`` is trunk layer j,
+    ``cka/<network>.head<k>`` stage k's head (labelled with the stage's name); ``network`` is
+    ``actor``, ``critic.qf0``, ``critic.qf1``."""
     rows = []
     for method in setting.methods:
         tables = [results.metrics(r) for r in setting.run_ids(method)]
         mean = pd.concat(tables).groupby("step").mean(numeric_only=True)
         for column in (c for c in mean.columns if c.startswith("cka/")):
-            network, layer = column.removeprefix("cka/").split(".", 1)
+            network, layer = _cka_layer(column, setting.sequence)
             curve = {"step": mean.index, "cka": mean[column].to_numpy()}
             rows.append(
                 pd.DataFrame({"method": method, "network": network, "layer": layer, **curve})
             )
     return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
+
+
+def _cka_layer(column: str, sequence: TaskSequence) -> tuple[str, str]:
+    """``cka/critic.qf0.layer1`` -> ``("critic.qf0", "layer1")``; a head gets its stage's name."""
+    named = re.fullmatch(r"cka/(.+)\.(layer\d+|head(\d+))", column)
+    if named is None:  # a column of another shape: the network is its first part
+        network, _, layer = column.removeprefix("cka/").partition(".")
+        return network, layer
+    network, layer, head = named.groups()
+    if head is not None and int(head) < len(sequence.stages):
+        layer = f"{layer} ({sequence.stages[int(head)]})"
+    return network, layer
 
 
 @dataclass(frozen=True)

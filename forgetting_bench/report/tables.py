@@ -11,13 +11,18 @@ from forgetting_bench.storage import atomic_write_text
 
 
 def format_interval(mean: float, low: float, high: float, digits: int = 2) -> str:
-    """``"0.52 [0.41, 0.63]"``; without an interval (one seed) just the value.
+    """``"0.52 [0.41, 0.63]"``; without an interval (one seed) just the value; "—" without a
+    value (nothing to compare against, e.g. no forward-transfer reference).
 
     >>> format_interval(0.5249, 0.4102, 0.6317)
     '0.52 [0.41, 0.63]'
     >>> format_interval(0.5, float("nan"), float("nan"))
     '0.50'
+    >>> format_interval(float("nan"), float("nan"), float("nan"))
+    '—'
     """
+    if math.isnan(mean):
+        return "—"
     if math.isnan(low) or math.isnan(high):
         return f"{mean:.{digits}f}"
     return f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
@@ -26,7 +31,8 @@ def format_interval(mean: float, low: float, high: float, digits: int = 2) -> st
 def interval_table(
     tidy: pd.DataFrame, rows: str, columns: str, labels: dict[str, str] | None = None
 ) -> pd.DataFrame:
-    """Pivot tidy ``mean, low, high`` rows into a table of formatted interval cells."""
+    """Pivot tidy ``mean, low, high`` rows into a table of formatted interval cells (empty where
+    a row has no value for a column, e.g. a method that did not run in a setting)."""
     cells = tidy.assign(
         cell=[
             format_interval(m, lo, hi)
@@ -36,7 +42,7 @@ def interval_table(
     table = cells.pivot(index=rows, columns=columns, values="cell")
     table = table.reindex(index=list(dict.fromkeys(tidy[rows])))  # rows in order of appearance
     order = list(dict.fromkeys(tidy[columns]))
-    table = table[order].rename(columns=labels or {})
+    table = table[order].fillna("").rename(columns=labels or {})
     table.columns.name = None
     return table.reset_index()
 

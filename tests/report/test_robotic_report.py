@@ -1,0 +1,283 @@
+"""The RoboticSequence part of the report, from fake run directories (nothing is run)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from fake_cells import robotic_config, robotic_metrics, robotic_summary, seal, write_cell
+
+from forgetting_bench.cli import main
+from forgetting_bench.errors import RunDirectoryError
+from forgetting_bench.experiment.matrix import load_matrix
+from forgetting_bench.experiment.rundir import CELLS, METRICS
+from forgetting_bench.report import figures
+from forgetting_bench.report.build import build_report
+from forgetting_bench.report.results import load_results
+from forgetting_bench.report.robotic import find_settings, success_panels
+from forgetting_bench.testbeds.sequences import load_sequence
+
+LEVEL = {"scratch": 0.4, "finetune": 0.8, "bc": 0.6}
+"""Final success of each method's fake runs (a linear climb from 0: AUC = level / 2)."""
+
+
+def _write(results: Path, run_id: str, config: dict, level: float, **kwargs) -> Path:
+    sequence = config.get("resolved", {}).get("sequence")
+    if sequence is None:  # a cell from before cells recorded it: it ran today's
+        sequence = vars(load_sequence(config["params"]["sequence"]))
+    stages, pretrained = tuple(sequence["stages"]), tuple(sequence["pretrained"])
+    metrics = kwargs.pop("metrics", robotic_metrics(level, len(stages)))
+    summary = robotic_summary(level, stages, pretrained)
+    return write_cell(results, run_id, config, metrics, summary, **kwargs)
+
+
+def _matrix_cells(results: Path, spec: str) -> list[str]:
+    """Fake cells of every cell of the shipped matrix ``spec``, each method at its LEVEL."""
+    matrix, preset = load_matrix(spec)
+    cells = matrix.cells(preset)
+    for cell in cells:
+        _write(results, cell.run_id, cell.to_dict(), LEVEL[cell.method])
+    return [c.run_id for c in cells]
+
+
+def _table(results: Path, name: str) -> pd.DataFrame:
+    path = results / "report" / "tables" / f"{name}.csv"
+    return pd.read_csv(path, dtype=str, keep_default_na=False)
+
+
+def _main_cells(results: Path, methods=("scratch", "finetune"), seeds=(0, 1), **params) -> None:
+    for method in methods:
+        for seed in seeds:
+            config = robotic_config(method, seed, **params)
+            _write(results, f"robotic-{method}-s{seed}", config, LEVEL[method])
+
+
+# Item 3: whole-sequence success is FPC's fraction of stages solved; all-solved is shown beside.
+
+
+def test_whole_sequence_transfer_is_on_the_fraction_of_stages_solved_with_all_solved_beside(
+    tmp_path: Path,
+) -> None:
+    _main_cells(tmp_path)
+    build_report(tmp_path)
+    table = _table(tmp_path, "robotic_forward_transfer").set_index("setting")
+    # AUCs: success 0.4 vs scratch 0.2 -> (0.4 - 0.2) / 0.8; all-solved 0.2 vs 0.1 -> 0.1 / 0.9.
+    assert table.loc["main · stages solved / N (FPC)", "finetune"] == "0.25 [0.25, 0.25]"
+    assert table.loc["main · all stages solved", "finetune"] == "0.11 [0.11, 0.11]"
+    assert table.loc["main · stages solved / N (FPC)", "scratch"] == "0.00 [0.00, 0.00]"
+    results = load_results(tmp_path)
+    panels = success_panels(results, find_settings(results)[0])
+    assert list(panels)[:2] == [
+        "whole sequence: stages solved / N (FPC)",
+        "whole sequence: all stages solved",
+    ]
+    assert panels["whole sequence: stages solved / N (FPC)"]["mean"].max() == pytest.approx(0.8)
+
+
+def test_cells_written_before_the_rename_read_score_as_success(tmp_path: Path) -> None:
+    for method in ("scratch", "finetune"):
+        old = robotic_metrics(LEVEL[method]).drop(columns=["all_solved", "success"])
+        old = old.assign(success=old["stage0"] / 2, score=old["stage0"])  # the old meanings
+        _write(tmp_path, f"old-{method}", robotic_config(method, 0), 0, metrics=old)
+    page = build_report(tmp_path).read_text()
+    table = _table(tmp_path, "robotic_forward_transfer").set_index("setting")
+    assert table.loc["main · stages solved / N (FPC)", "finetune"] == "0.25"
+    assert table.loc["main · all stages solved", "finetune"] == "0.11"
+    assert "their `score` is read as `success`" in page
+
+
+# Item 5: every setting is paired with its scratch reference explicitly.
+
+
+def test_reset_last_layer_settings_share_the_one_scratch_reference(tmp_path: Path) -> None:
+    _matrix_cells(tmp_path, "reset-last-layer:smoke")
+    settings = {s.name: s for s in find_settings(load_results(tmp_path))}
+    assert set(settings) == {"reset_last_layer=none", "reset_last_layer=actor+critic"}
+    reset = settings["reset_last_layer=actor+critic"].reference
+    assert reset is not None and reset.setting == "reset_last_layer=none"
+    assert reset.differs == ("reset_last_layer",)
+    assert settings["reset_last_layer=actor+critic"].compared.keys() == {
+        "scratch (reference)", "finetune", "bc"
+    }  # fmt: skip
+
+    page = build_report(tmp_path).read_text()
+    table = _table(tmp_path, "robotic_forward_transfer").set_index("setting")
+    for setting in settings:
+        assert table.loc[f"{setting} · stages solved / N (FPC)", "finetune"] == "0.25"
+        assert table.loc[f"{setting} · stages solved / N (FPC)", "bc"] == "0.12"  # 0.1 / 0.8
+    references = _table(tmp_path, "robotic_references").set_index("setting")
+    assert references.loc["reset_last_layer=none"].iloc[0].startswith("its own scratch runs")
+    assert "the scratch runs of `reset_last_layer=none`" in page
+    assert "differ only in reset_last_layer" in page
+    assert "no scratch reference" not in page
+    assert (tmp_path / "report" / "figures" / "robotic_transfer_1.png").is_file()
+
+
+def test_bc_memory_settings_are_paired_and_one_without_a_reference_is_named(
+    tmp_path: Path,
+) -> None:
+    run_ids = _matrix_cells(tmp_path, "bc-memory:smoke")
+    config = load_results(tmp_path).configs[run_ids[0]]
+    other = {**config, "params": {**config["params"], "steps": 800}}  # no scratch at 800 steps
+    _write(tmp_path, "robotic-bc-800-steps", other, LEVEL["bc"])
+
+    settings = {s.name: s for s in find_settings(load_results(tmp_path))}
+    for memory in (100, 1000):
+        reference = settings[f"steps=400, memory={memory}"].reference
+        assert reference.setting == "steps=400, memory=10000" and reference.differs == ("memory",)
+    assert settings["steps=800, memory=100"].reference is None
+
+    page = build_report(tmp_path).read_text()
+    table = _table(tmp_path, "robotic_forward_transfer").set_index("setting")
+    assert table.loc["steps=400, memory=100 · stages solved / N (FPC)", "bc"] == "0.12"
+    assert table.loc["steps=800, memory=100 · stages solved / N (FPC)", "bc"] == "—"  # not dropped
+    assert table.loc["steps=800, memory=100 · stages solved / N (FPC)", "finetune"] == ""
+    stages = _table(tmp_path, "robotic_stage_transfer").set_index("setting")
+    assert stages.loc["steps=800, memory=100 · hammer-v3", "bc"] == "—"
+    assert "robotic settings without a scratch reference: 1" in page
+    assert "`steps=800, memory=100`" in page.split("## ")[0]  # named in the status list
+    references = _table(tmp_path, "robotic_references").set_index("setting")
+    assert references.loc["steps=800, memory=100"].iloc[0].startswith("**none**")
+
+
+# Item 14: stage names from each cell's recorded sequence; mixed provenance is warned about.
+
+
+def test_stages_come_from_the_sequence_each_cell_recorded(tmp_path: Path) -> None:
+    recorded = {"name": "main", "version": 7, "stages": ["reach-v3", "push-v3"],
+                "pretrained": ["push-v3"]}  # fmt: skip
+    for method in ("scratch", "finetune"):
+        config = robotic_config(method, 0) | {"resolved": {"sequence": recorded}}
+        _write(tmp_path, f"recorded-{method}", config, LEVEL[method])
+        legacy = robotic_config(method, 0)
+        del legacy["resolved"]  # written before cells recorded their sequence
+        _write(tmp_path, f"legacy-{method}", legacy, LEVEL[method])
+
+    page = build_report(tmp_path).read_text()
+    stages = _table(tmp_path, "robotic_stage_transfer")["setting"].tolist()
+    assert stages[:2] == [
+        "sequence=main (version 1) · hammer-v3",
+        "sequence=main (version 1) · push-v3",
+    ]
+    assert stages[4:] == [
+        "sequence=main (version 7) · reach-v3",
+        "sequence=main (version 7) · push-v3 (pre-trained)",
+    ]
+    status = page.split("## ")[0]
+    assert "2 cells ran sequence `main` without recording it" in status
+    assert "today's `sequences/main.toml` (version 1)" in status
+
+
+def test_cells_from_different_commits_or_code_are_warned_about(tmp_path: Path) -> None:
+    for seed, commit, code in ((0, "abc123", "c1"), (1, "abc123", "c1"), (2, "def456+dirty", "c2")):
+        _write(tmp_path, f"cell-{seed}", robotic_config("scratch", seed), 0.4,
+               system={"git_commit": commit, "code": code})  # fmt: skip
+    status = build_report(tmp_path).read_text().split("## ")[0]
+    assert "2 different git commits: `abc123` (2 cells), `def456+dirty` (1 cells)" in status
+    assert "2 different code fingerprints: `c1` (2 cells), `c2` (1 cells)" in status
+
+    same = tmp_path / "same"
+    _main_cells(same)
+    assert "different" not in build_report(same).read_text().split("## ")[0]
+
+
+# Items 18 and 19: broken cells are listed with the reason, bad output places are one line.
+
+
+def test_broken_cells_are_listed_with_the_reason_and_left_out_of_the_numbers(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _main_cells(tmp_path)
+    good = robotic_metrics(0.8).to_csv(index=False)
+    write_cell(tmp_path, "garbage", robotic_config("finetune", 7), "hello world\nnot, a csv\n")
+    write_cell(tmp_path, "not-object", [1, 2, 3], good)
+    write_cell(tmp_path, "text-column", robotic_config("finetune", 8), good + "300,oops\n")
+    torn = write_cell(tmp_path, "torn", robotic_config("finetune", 9), good)
+    (torn / METRICS).write_text(good[: len(good) - 7])  # cut mid-row after COMPLETE
+    resealed = write_cell(tmp_path, "torn-resealed", robotic_config("finetune", 10), good)
+    (resealed / METRICS).write_text(good[:-2])  # every field there, the last number cut short
+    seal(resealed)  # the checksum agrees: the cut must be seen in the file itself
+    odd = write_cell(tmp_path, "bad-steps", robotic_config("finetune", 11), good)
+    (odd / METRICS).write_text(good.replace("\n100,", "\n300,", 1))
+    seal(odd)
+
+    assert main(["report", str(tmp_path)]) == 0
+    page = (tmp_path / "report" / "report.md").read_text()
+    status = page.split("## ")[0]
+    assert "- complete cells: 4" in status
+    assert "broken (marked complete, but files damaged or unreadable): 6" in status
+    for run_id, reason in {
+        "garbage": "metrics.csv does not start with a header whose first column is step",
+        "not-object": "config.json is not a cell record",
+        "text-column": "metrics.csv is truncated or malformed (line 5 is not a whole row)",
+        "torn": "metrics.csv: ",  # the manifest's size/checksum line
+        "torn-resealed": "metrics.csv is truncated or malformed (its last line",
+        "bad-steps": "metrics.csv: steps are not increasing",
+    }.items():
+        assert f"- `{run_id}`: {reason}" in status
+    text = good.replace("0.4,", "zero,", 1)
+    write_cell(tmp_path, "words", robotic_config("finetune", 12), text)
+    assert "metrics.csv column 'success' holds text" in load_results(tmp_path).broken["words"]
+    # The numbers are those of the four good cells alone.
+    table = _table(tmp_path, "robotic_forward_transfer").set_index("setting")
+    assert table.loc["main · stages solved / N (FPC)", "finetune"] == "0.25 [0.25, 0.25]"
+
+
+@pytest.mark.parametrize("where", ["file", "under-a-file", "not-a-report", "results"])
+def test_a_bad_output_place_is_one_line_and_exit_2(
+    tmp_path: Path, where: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    results = tmp_path / "results"
+    _main_cells(results, seeds=(0,))
+    (tmp_path / "file").write_text("not a directory")
+    (tmp_path / "not-a-report").mkdir()
+    (tmp_path / "not-a-report" / "thesis.tex").write_text("precious")
+    out = {"file": tmp_path / "file", "under-a-file": tmp_path / "file" / "report",
+           "not-a-report": tmp_path / "not-a-report", "results": results}[where]  # fmt: skip
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+
+    with pytest.raises(RunDirectoryError, match=f"cannot write the report to {out}: "):
+        build_report(results, out)
+    assert main(["report", str(results), "--out", str(out)]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "Traceback" not in error
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+def _snapshot(directory: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(directory)): p.read_bytes() for p in directory.rglob("*")
+            if p.is_file()}  # fmt: skip
+
+
+def test_a_failed_build_leaves_the_earlier_report_whole_and_no_staging(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    results = tmp_path / "results"
+    _main_cells(results)
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    with monkeypatch.context() as patch:  # the first build fails: no report at all
+        patch.setattr(figures, "plot_cka", boom)
+        with pytest.raises(RuntimeError, match="boom"):
+            build_report(results)
+    assert sorted(p.name for p in results.iterdir()) == [CELLS]
+
+    build_report(results)
+    (results / "report" / "stale.txt").write_text("from an older report")
+    earlier = _snapshot(results / "report")
+    _main_cells(results, methods=("bc",))  # the next report has a bc column everywhere
+    with monkeypatch.context() as patch:
+        patch.setattr(figures, "plot_cka", boom)
+        with pytest.raises(RuntimeError, match="boom"):
+            build_report(results)
+    assert _snapshot(results / "report") == earlier
+    assert sorted(p.name for p in results.iterdir()) == [CELLS, "report"]
+
+    build_report(results)  # a whole new report replaces the earlier one entirely
+    assert not (results / "report" / "stale.txt").exists()
+    assert "bc" in _table(results, "robotic_forward_transfer").columns
+    shutil.rmtree(results / "report")
