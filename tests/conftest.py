@@ -7,8 +7,13 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from forgetting_bench.testbeds.stitched import StitchedEnv
+
+# The test networks are tiny: one thread is as fast, and does not fight a second worker or the
+# other core's tests for both cores.
+torch.set_num_threads(1)
 
 TINY_MATRIX = """
 description = "tiny: two MDP scenarios and a 2x2 AppleRetrieval grid"
