@@ -30,5 +30,38 @@ class RunDirectoryError(ForgettingBenchError):
     """A results or run directory is missing, corrupt or not a directory."""
 
 
-class CheckpointError(ForgettingBenchError):
-    """A saved agent or model is missing, corrupt, or does not match what loads it."""
+class CheckpointError(ForgettingBenchError, ValueError):
+    """A saved agent or model is corrupt, or does not match what loads it.
+
+    Also a :class:`ValueError`, what Stable-Baselines3 raises for a file that is not its zip, so
+    code written against SB3's ``load`` keeps catching it.
+    """
+
+
+class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
+    """A saved agent or model (or a file of a training checkpoint) does not exist.
+
+    Also a :class:`FileNotFoundError`, what SB3 and ``open`` raise for a missing file.
+    """
+
+
+class IncompatibleStateError(CheckpointError, RuntimeError):
+    """A retained state's keys do not match what loads it: some are missing or unexpected.
+
+    Also a :class:`RuntimeError`, what torch's ``Module.load_state_dict(strict=True)`` raises.
+    """
+
+    def __init__(self, owner: str, missing: list[str], unexpected: list[str]) -> None:
+        self.owner, self.missing, self.unexpected = owner, sorted(missing), sorted(unexpected)
+        parts = [
+            f"{kind} key(s) {', '.join(map(repr, keys))}"
+            for kind, keys in (("missing", self.missing), ("unexpected", self.unexpected))
+            if keys
+        ]
+        super().__init__(f"error(s) in loading the state of {owner}: {'; '.join(parts)}")
+
+    def with_prefix(self, prefix: str, owner: str) -> IncompatibleStateError:
+        """The same error with every key name prefixed (as it is named one level up)."""
+        return IncompatibleStateError(
+            owner, [prefix + key for key in self.missing], [prefix + key for key in self.unexpected]
+        )

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from forgetting_bench.errors import CheckpointError
+from forgetting_bench.errors import CheckpointError, CheckpointNotFoundError
 from forgetting_bench.regularisers.base import Regulariser
 
 MODEL, BUFFER, RNG = "model.zip", "replay_buffer.pkl", "rng.pt"
@@ -57,7 +57,10 @@ def load_training_state(
     """The agent saved by :func:`save_training_state`, with its buffer and generators restored.
 
     ``regularisers`` are built again by the caller (they are configuration) and receive their
-    saved state; a missing or corrupt file raises :class:`CheckpointError`.
+    saved state (``kwargs`` go to ``cls.load``, e.g. ``strict``). A missing file raises
+    :class:`~forgetting_bench.errors.CheckpointNotFoundError` (a ``FileNotFoundError``), a
+    corrupt or mismatched one :class:`~forgetting_bench.errors.CheckpointError` (a
+    ``ValueError``).
     """
     model = cls.load(directory / MODEL, env=env, regularisers=list(regularisers), **kwargs)
     try:
@@ -67,6 +70,10 @@ def load_training_state(
         np.random.set_state(rng["numpy"])
         random.setstate(rng["python"])
         model.action_space.np_random.bit_generator.state = rng["action_space"]
+    except FileNotFoundError as error:
+        raise CheckpointNotFoundError(
+            f"cannot resume from {str(directory)!r}: missing {error.filename}"
+        ) from None
     except (OSError, EOFError, pickle.UnpicklingError, KeyError, RuntimeError, ValueError,
             TypeError) as error:  # fmt: skip
         raise CheckpointError(

@@ -2,10 +2,13 @@
 
 As for :mod:`forgetting_bench.agents.sac`: :meth:`train` is SB3 2.9's ``PPO.train`` copied, every
 added or changed line marked ``# [fb]``; without a regulariser, training is bit-identical to
-upstream PPO for the same seed (tested). PPO's actor and critic are one policy object, so every
-regulariser receives ``self.policy`` whatever its ``target``; the penalties are added to PPO's
-total loss. A regulariser with ``replaces_entropy`` (KL-to-prior, VPT style) replaces the
-entropy bonus.
+upstream PPO for the same seed (tested). PPO's actor and critic are one policy object; a
+regulariser is given one path of it as its network (:meth:`RegularisedPPO.network_for`): the
+policy path for ``target="actor"`` (:class:`~forgetting_bench.regularisers.functional.SB3PolicyPath`:
+the features extractor the policy uses, ``mlp_extractor.policy_net``, ``action_net``,
+``log_std``), the value path for ``"critic"`` (``SB3ValuePath``). The penalties are added to
+PPO's total loss. A regulariser with ``replaces_entropy`` (KL-to-prior, VPT style) replaces the
+entropy bonus: the loss is then ``L_clip + vf_coef·L_vf + penalties``.
 """
 
 from __future__ import annotations
@@ -19,23 +22,33 @@ from torch.nn import functional as F
 
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
 from forgetting_bench.regularisers.base import Regulariser
+from forgetting_bench.regularisers.functional import SB3PolicyPath, SB3ValuePath
 
 
 class RegularisedPPO(RegularisedAlgorithm, PPO):
     """PPO whose loss carries regulariser penalties.
 
-    :param regularisers: the penalties (they add up); logged as ``reg/<name>``.
+    :param regularisers: the penalties (they add up), each targeting ``"actor"`` (the policy
+        path, default) or ``"critic"`` (the value path); logged as ``reg/<name>`` and
+        ``reg/critic_<name>``. BC, EWC and KL-to-prior work on Gaussian (``Box``) and
+        categorical (``Discrete``) policies.
     :param kwargs: everything else is SB3's ``PPO`` (same names, units and defaults).
     """
 
     def network_for(self, reg: Regulariser) -> th.nn.Module:
-        return self.policy
+        """The path of ``self.policy`` that ``reg`` protects, as a network of its own (sharing
+        the policy's modules): :class:`SB3PolicyPath` for the actor, :class:`SB3ValuePath` for
+        the critic."""
+        return SB3PolicyPath(self.policy) if reg.target == "actor" else SB3ValuePath(self.policy)
 
     def _penalties(self, observations: th.Tensor) -> dict[str, th.Tensor]:
         if not self.finetuning:
             return {}
         return {
-            f"reg/{reg.name}": reg.penalty(self.policy, observations) for reg in self.regularisers
+            ("reg/" if reg.target == "actor" else "reg/critic_") + reg.name: reg.penalty(
+                self.network_for(reg), observations
+            )
+            for reg in self.regularisers
         }
 
     def train(self) -> None:
@@ -54,9 +67,7 @@ class RegularisedPPO(RegularisedAlgorithm, PPO):
 
         entropy_losses = []
         penalty_logs: dict[str, list[float]] = {}  # [fb]
-        replaces_entropy = self.finetuning and any(
-            r.replaces_entropy for r in self.regularisers
-        )  # [fb]
+        replaces_entropy = self._entropy_replaced()  # [fb]
         pg_losses, value_losses = [], []
         clip_fractions = []
 

@@ -25,8 +25,10 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
     """SAC whose actor (and optionally critic) loss carries regulariser penalties.
 
     :param regularisers: the penalties, each targeting ``"actor"`` (default) or ``"critic"``;
-        several compose (their penalties add up). A regulariser with ``replaces_entropy = True``
-        (KL-to-prior in VPT mode) replaces the entropy bonus of the actor loss.
+        several compose (their penalties add up). While an actor regulariser with
+        ``replaces_entropy = True`` (KL-to-prior in VPT mode) is active, the entropy terms are
+        off: α is 0 in the actor loss and in the critic's target (``train/ent_coef`` logs 0),
+        and an automatic α is not learned (it keeps its value for after the phase).
     :param kwargs: everything else is SB3's ``SAC`` (same names, units and defaults).
 
     Logged per gradient step, averaged over a ``train`` call: SB3's ``train/*`` keys, and
@@ -62,9 +64,7 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
         ent_coef_losses, ent_coefs = [], []
         actor_losses, critic_losses = [], []
         penalty_logs: dict[str, list[float]] = {}  # [fb]
-        replaces_entropy = self.finetuning and any(  # [fb]
-            r.replaces_entropy and r.target == "actor" for r in self.regularisers
-        )  # [fb]
+        replaces_entropy = self._entropy_replaced()  # [fb]
 
         for gradient_step in range(gradient_steps):
             # Sample replay buffer
@@ -81,7 +81,9 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
             log_prob = log_prob.reshape(-1, 1)
 
             ent_coef_loss = None
-            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            if replaces_entropy:  # [fb] VPT-style KL: no soft terms (alpha 0), alpha not learned
+                ent_coef = th.zeros((), device=self.device)  # [fb]
+            elif self.ent_coef_optimizer is not None and self.log_ent_coef is not None:  # [fb] if
                 # Important: detach the variable from the graph
                 # so we don't change it with other losses
                 # see https://github.com/rail-berkeley/softlearning/issues/60
@@ -143,8 +145,7 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
             # Min over all critic networks
             q_values_pi = th.cat(self.critic(replay_data.observations, actions_pi), dim=1)
             min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
-            entropy_term = 0.0 if replaces_entropy else ent_coef * log_prob  # [fb]
-            actor_loss = (entropy_term - min_qf_pi).mean()  # [fb] upstream: ent_coef * log_prob
+            actor_loss = (ent_coef * log_prob - min_qf_pi).mean()
             actor_penalties = self._penalties("actor", replay_data.observations)  # [fb]
             actor_loss = actor_loss + sum(actor_penalties.values())  # [fb]
             actor_losses.append(actor_loss.item())

@@ -13,10 +13,16 @@ from forgetting_bench.regularisers.bc import BehaviouralCloning
 from forgetting_bench.regularisers.bcel import BCExpertLogLikelihood
 from forgetting_bench.regularisers.ewc import EWC
 from forgetting_bench.regularisers.functional import (
+    CategoricalParams,
+    GaussianParams,
+    SB3PolicyPath,
+    SB3ValuePath,
     categorical_kl,
     diag_gaussian_kl,
-    gaussian_fisher_diagonal,
+    fisher_diagonal,
+    kl,
     l2_penalty,
+    sb3_dist_params,
     sb3_gaussian_params,
 )
 from forgetting_bench.regularisers.kl_prior import KLToPrior
@@ -37,14 +43,20 @@ __all__ = [
     "REGULARISERS",
     "BCExpertLogLikelihood",
     "BehaviouralCloning",
+    "CategoricalParams",
+    "GaussianParams",
     "KLToPrior",
     "NotStartedError",
     "PretrainData",
     "Regulariser",
+    "SB3PolicyPath",
+    "SB3ValuePath",
     "categorical_kl",
     "diag_gaussian_kl",
-    "gaussian_fisher_diagonal",
+    "fisher_diagonal",
+    "kl",
     "l2_penalty",
+    "sb3_dist_params",
     "sb3_gaussian_params",
     "shared_parameters",
 ]

@@ -16,19 +16,23 @@ A regulariser never mutates the network or reads an agent's private fields; agen
 hooks. ``state_dict()``/``load_state_dict()`` carry its retained state (tensors only) so agents
 save and load it with their weights: a fresh regulariser built with the same arguments and given
 ``load_state_dict(saved)`` instead of ``start`` returns the same penalties as the saved one.
+Loading is strict by default, as torch's ``Module.load_state_dict``: missing or unexpected keys
+raise :class:`~forgetting_bench.errors.IncompatibleStateError` naming them. What depends on the
+network (which parameters L2/EWC anchor, the prior's weights) is checked by ``verify(network)``,
+which ``penalty`` runs on its first call after a strict load and agents run right after loading.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from typing import Literal, TypeVar
 
 import torch
 from torch import nn
 
-from forgetting_bench.errors import ConfigError, ForgettingBenchError
+from forgetting_bench.errors import ConfigError, ForgettingBenchError, IncompatibleStateError
 
 _T = TypeVar("_T")
 
@@ -86,8 +90,21 @@ class Regulariser(ABC):
         with ``torch.load(weights_only=True)``); ``{}`` before ``start``."""
         return {}
 
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:  # noqa: B027
-        """Restore what :meth:`state_dict` returned (``{}``: back to not started)."""
+    def load_state_dict(self, state: Mapping[str, torch.Tensor], strict: bool = True) -> None:
+        """Restore what :meth:`state_dict` returned (``{}``: back to not started).
+
+        ``strict``: a key this regulariser does not save, or one it needs that is missing,
+        raises :class:`~forgetting_bench.errors.IncompatibleStateError` naming them (the base
+        class saves nothing, so every key is unexpected); ``strict=False`` ignores unexpected
+        keys and, where the rest still makes sense, missing ones (documented per method).
+        """
+        check_keys(self, (), state.keys(), strict)
+
+    def verify(self, network: nn.Module) -> None:  # noqa: B027 (optional hook)
+        """Check that the loaded state fits ``network`` (the one ``penalty`` will be given):
+        :class:`~forgetting_bench.errors.IncompatibleStateError` naming what is missing or
+        unexpected, :class:`NotStartedError` if nothing is retained. Nothing to check by
+        default."""
 
     def _started(self, retained: _T | None) -> _T:
         """``retained`` (what ``start`` captured), or a clear error if ``start`` has not run."""
@@ -97,6 +114,35 @@ class Regulariser(ABC):
                 "start(network, data) when fine-tuning begins, or load_state_dict(saved)"
             )
         return retained
+
+
+def check_keys(
+    owner: Regulariser, missing: Collection[str], unexpected: Collection[str], strict: bool
+) -> None:
+    """Raise :class:`IncompatibleStateError` for ``owner``'s state if keys are missing or, when
+    ``strict``, unexpected (a loader that can go on without the missing ones passes ``()``
+    for them when not strict)."""
+    unexpected = list(unexpected) if strict else []
+    if missing or unexpected:
+        raise IncompatibleStateError(type(owner).__name__, list(missing), unexpected)
+
+
+def verify_anchors(
+    owner: Regulariser,
+    anchors: Mapping[str, torch.Tensor],
+    selected: Mapping[str, nn.Parameter],
+    network: nn.Module,
+) -> None:
+    """Refuse the ``anchors`` of a weight-space regulariser (L2, EWC) that miss a parameter it
+    protects (``selected``) or name one ``network`` does not have, naming the state's keys
+    (``anchor.<name>``)."""
+    named = dict(network.named_parameters())
+    check_keys(
+        owner,
+        [f"anchor.{name}" for name in selected if name not in anchors],
+        [f"anchor.{name}" for name in anchors if name not in named],
+        strict=True,
+    )
 
 
 def require_data(regulariser: Regulariser, data: PretrainData | None) -> PretrainData:

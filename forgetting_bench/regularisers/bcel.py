@@ -8,6 +8,9 @@ from typing_extensions import override
 from forgetting_bench.errors import ConfigError
 from forgetting_bench.regularisers.base import PretrainData, device_of
 from forgetting_bench.regularisers.functional import (
+    GaussianParams,
+    SB3PolicyPath,
+    as_policy_params,
     squashed_gaussian_log_prob,
 )
 from forgetting_bench.regularisers.memory import MemoryRegulariser
@@ -27,7 +30,9 @@ class BCExpertLogLikelihood(MemoryRegulariser):
     log π includes the tanh correction; the expert actions must be in the policy's ``[-1, 1]``
     space (SB3 SAC: ``policy.scale_action``) and are clipped to ±(1 − 1e-6). Unlike the other
     regularisers the penalty is not 0 at the pre-trained policy: it is the negative
-    log-likelihood (nats), which can be negative. Needs ``data.expert_actions``. Actor only.
+    log-likelihood (nats), which can be negative. Needs ``data.expert_actions``. Actor only, and
+    SAC's (squashed) policies only: PPO's Gaussian is not squashed, and its categorical is not a
+    Gaussian; both are refused at ``start``.
 
     Args:
         coef: λ, the weight of the negative log-likelihood.
@@ -38,9 +43,15 @@ class BCExpertLogLikelihood(MemoryRegulariser):
     """
 
     name = "bcel"
+    columns = (frozenset({"observations", "actions"}),)
 
     @override
     def _rows(self, network: nn.Module, data: PretrainData, keep: Tensor) -> dict[str, Tensor]:
+        if isinstance(network, SB3PolicyPath):
+            raise ConfigError(
+                "BCExpertLogLikelihood needs a tanh-squashed Gaussian policy (SAC's); "
+                "PPO's policy is not squashed: use BehaviouralCloning or KLToPrior there"
+            )
         if data.expert_actions is None:
             raise ConfigError(
                 "BCExpertLogLikelihood needs the expert's actions: pass "
@@ -62,5 +73,9 @@ class BCExpertLogLikelihood(MemoryRegulariser):
     @override
     def penalty(self, network: nn.Module, observations: Tensor) -> Tensor:
         batch = self._batch()
-        mean, log_std = self.dist_params(network, batch["observations"])
-        return -self.coef * squashed_gaussian_log_prob(mean, log_std, batch["actions"]).mean()
+        params = as_policy_params(self.dist_params(network, batch["observations"]))
+        if not isinstance(params, GaussianParams):
+            raise ConfigError(
+                f"BCExpertLogLikelihood needs a Gaussian policy, got {type(params).__name__}"
+            )
+        return -self.coef * squashed_gaussian_log_prob(*params, batch["actions"]).mean()

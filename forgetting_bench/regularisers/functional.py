@@ -3,6 +3,13 @@
 The regulariser classes of this package are thin wrappers around these: they decide *what* is
 retained and *when*; these functions compute the numbers. Nothing here reads an agent's fields.
 
+A policy's action distribution at a batch of states is given by its parameters: a
+:class:`GaussianParams` (diagonal Gaussian, pre-tanh for a squashed policy) or a
+:class:`CategoricalParams` (logits); a plain ``(mean, log_std)`` tuple counts as a Gaussian.
+:func:`kl` and :func:`fisher_diagonal` work on either. The ``sb3_*`` adapters and
+:class:`SB3PolicyPath` get them from Stable-Baselines3's networks (SAC's ``Actor``, the policy
+path of PPO's ``ActorCriticPolicy``).
+
 Shapes: ``B`` is the batch, ``A`` the action dimension (or number of discrete actions). Log-std
 and logits are in nats; KLs are in nats.
 """
@@ -10,14 +17,66 @@ and logits are in nats; KLs are in nats.
 from __future__ import annotations
 
 from collections.abc import Callable, Collection, Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
+from gymnasium import spaces
+from stable_baselines3.common.distributions import (
+    CategoricalDistribution,
+    DiagGaussianDistribution,
+    SquashedDiagGaussianDistribution,
+)
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.preprocessing import preprocess_obs
 from torch import Tensor, nn
 from torch.func import functional_call, jacrev, vmap
 
-DistParams = Callable[[nn.Module, Tensor], tuple[Tensor, Tensor]]
-"""``dist_params(network, obs (B, obs_dim)) -> (mean (B, A), log_std (B, A))``, pre-tanh."""
+
+class GaussianParams(NamedTuple):
+    """A diagonal Gaussian over actions (pre-tanh for a tanh-squashed policy)."""
+
+    mean: Tensor
+    """``(B, A)`` the mean."""
+    log_std: Tensor
+    """``(B, A)`` the log standard deviation (nats)."""
+
+
+class CategoricalParams(NamedTuple):
+    """A categorical distribution over ``A`` discrete actions."""
+
+    logits: Tensor
+    """``(B, A)`` unnormalised log-probabilities; ``-inf`` marks an impossible action."""
+
+
+PolicyParams = GaussianParams | CategoricalParams
+"""The parameters of a policy's action distribution at a batch of states."""
+
+DistParams = Callable[[nn.Module, Tensor], PolicyParams | tuple[Tensor, Tensor]]
+"""``dist_params(network, obs (B, obs_dim...))``: the policy's distribution there, a
+:data:`PolicyParams` or a ``(mean (B, A), log_std (B, A))`` tuple (a Gaussian, pre-tanh)."""
+
+
+def as_policy_params(value: PolicyParams | tuple[Tensor, Tensor]) -> PolicyParams:
+    """``value`` as :data:`PolicyParams`: a plain ``(mean, log_std)`` pair becomes a Gaussian."""
+    if isinstance(value, GaussianParams | CategoricalParams):
+        return value
+    if isinstance(value, tuple) and len(value) == 2:
+        return GaussianParams(*value)
+    raise TypeError(
+        "dist_params must return GaussianParams, CategoricalParams or a (mean, log_std) pair, "
+        f"not {type(value).__name__}"
+    )
+
+
+def kl(p: PolicyParams | tuple[Tensor, Tensor], q: PolicyParams | tuple[Tensor, Tensor]) -> Tensor:
+    """``KL(p ‖ q)`` of two distributions of one kind, ``(B,)`` nats: :func:`diag_gaussian_kl`
+    (summed over action dimensions) or :func:`categorical_kl`."""
+    p, q = as_policy_params(p), as_policy_params(q)
+    if isinstance(p, GaussianParams) and isinstance(q, GaussianParams):
+        return diag_gaussian_kl(p.mean, p.log_std, q.mean, q.log_std)
+    if isinstance(p, CategoricalParams) and isinstance(q, CategoricalParams):
+        return categorical_kl(p.logits, q.logits)
+    raise TypeError(f"kl: p is {type(p).__name__} but q is {type(q).__name__}")
 
 
 def l2_penalty(
@@ -116,11 +175,11 @@ class _DistParamsCall(nn.Module):
         self.network = network
         self.dist_params = dist_params
 
-    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        return self.dist_params(self.network, obs)
+    def forward(self, obs: Tensor) -> PolicyParams:
+        return as_policy_params(self.dist_params(self.network, obs))
 
 
-def gaussian_fisher_diagonal(
+def fisher_diagonal(
     network: nn.Module,
     observations: Tensor,
     dist_params: DistParams,
@@ -130,32 +189,37 @@ def gaussian_fisher_diagonal(
     min_value: float = 1e-5,
     var_eps: float = 1e-6,
 ) -> dict[str, Tensor]:
-    """Diagonal Fisher information of a diagonal-Gaussian policy, as Continual World's EWC.
+    """Diagonal Fisher information of a policy, as Continual World's EWC.
 
-    For one state s with pre-tanh mean μ(s) and std σ(s) (``A`` action dimensions) the Fisher of
-    N(μ, diag σ²) with respect to a parameter θ is::
+    For a diagonal Gaussian at a state s, with pre-tanh mean μ(s) and std σ(s) (``A`` action
+    dimensions), the Fisher with respect to a parameter θ is::
 
         F(s) = Σ_d [(∂μ_d/∂θ)² + 2 (∂σ_d/∂θ)²] / (σ_d² + var_eps)
 
     which with ``var_eps = 0`` is the textbook ``Σ_d (∂μ_d/∂θ)²/σ_d² + 2 (∂ log σ_d/∂θ)²``
-    (since ∂σ = σ ∂log σ). ``var_eps = 1e-6`` is CW's guard against a vanishing std. Each
-    per-example F(s) is clipped from below at ``min_value`` and then averaged over the states —
-    in CW's order (the clip is per example, not of the average). Computed through the tanh-free
-    Gaussian: the tanh squashing does not depend on θ. Where ``dist_params`` clamps log-std, the
-    std's gradient is 0 there, as it is for the policy.
+    (since ∂σ = σ ∂log σ). ``var_eps = 1e-6`` is CW's guard against a vanishing std. Computed
+    through the tanh-free Gaussian: the tanh squashing does not depend on θ. Where
+    ``dist_params`` clamps log-std, the std's gradient is 0 there, as it is for the policy. For a
+    categorical with probabilities π(a | s)::
+
+        F(s) = Σ_a π(a | s) (∂ log π(a | s)/∂θ)²
+
+    the diagonal of the exact Fisher (``var_eps`` plays no part). Each per-example F(s) is
+    clipped from below at ``min_value`` and then averaged over the states — in CW's order (the
+    clip is per example, not of the average).
 
     Args:
         network: the policy; not modified. Run as it is (its train/eval mode is kept); it must
             be vmap-able (no batch norm in train mode, no in-place updates of buffers).
         observations: ``(n, obs_dim...)`` the states to average over.
-        dist_params: ``(network, obs (B, obs_dim...)) -> (mean (B, A), log_std (B, A))``, e.g.
-            :func:`sb3_gaussian_params`.
+        dist_params: ``(network, obs (B, obs_dim...)) -> PolicyParams`` (or a ``(mean,
+            log_std)`` pair), e.g. :func:`sb3_dist_params`.
         batch_size: states whose per-example gradients are computed at once; memory grows as
             ``batch_size × 2A × n_params`` floats. Does not change the result.
         names: compute only these parameters of ``network`` (default: every parameter that
             requires grad); names of parameters that do not require grad are skipped.
         min_value: lower clip of each per-example Fisher entry.
-        var_eps: added to σ² in the denominator (CW: 1e-6).
+        var_eps: added to σ² in the Gaussian's denominator (CW: 1e-6).
 
     Returns:
         ``{name: (param shape)}`` the Fisher diagonal of each parameter, detached, at least
@@ -164,11 +228,11 @@ def gaussian_fisher_diagonal(
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if len(observations) == 0:
-        raise ValueError("gaussian_fisher_diagonal needs at least one observation")
+        raise ValueError("fisher_diagonal needs at least one observation")
     named = dict(network.named_parameters())
     unknown = sorted(set(names or ()) - named.keys())
     if unknown:
-        raise KeyError(f"gaussian_fisher_diagonal: the network has no parameters {unknown}")
+        raise KeyError(f"fisher_diagonal: the network has no parameters {unknown}")
     params = {
         name: param.detach()
         for name, param in named.items()
@@ -179,18 +243,23 @@ def gaussian_fisher_diagonal(
     module = _DistParamsCall(network, dist_params)
 
     def scaled_outputs(p: dict[str, Tensor], obs: Tensor) -> Tensor:
-        """``(2A,)`` outputs whose squared gradients sum to the Fisher: μ_d / √(σ_d² + ε) and
-        √2 σ_d log σ_d / √(σ_d² + ε), the scales held constant (detached)."""
+        """Outputs whose squared gradients sum to the Fisher, their scales held constant
+        (detached): Gaussian, ``(2A,)`` μ_d / √(σ_d² + ε) and √2 σ_d log σ_d / √(σ_d² + ε);
+        categorical, ``(A,)`` √π(a) log π(a)."""
         # One state at a time (vmap adds the batch), as a batch of one for the network.
         swapped = {f"network.{name}": value for name, value in p.items()}
-        mean, log_std = functional_call(module, swapped, (obs.unsqueeze(0),))
-        std = log_std[0].detach().exp()
+        dist = functional_call(module, swapped, (obs.unsqueeze(0),))
+        if isinstance(dist, CategoricalParams):
+            log_prob = torch.log_softmax(dist.logits[0], dim=-1)
+            return log_prob.detach().exp().sqrt() * log_prob
+        mean, log_std = dist.mean[0], dist.log_std[0]
+        std = log_std.detach().exp()
         scale = torch.rsqrt(std.square() + var_eps)
         # (∂σ)² = σ² (∂log σ)²: CW's std gradient, from the log-std.
-        return torch.cat([mean[0] * scale, (2.0**0.5) * std * scale * log_std[0]])
+        return torch.cat([mean * scale, (2.0**0.5) * std * scale * log_std])
 
     def per_example(obs: Tensor) -> dict[str, Tensor]:
-        jacobian = jacrev(scaled_outputs)(params, obs)  # {name: (2A, *param shape)}
+        jacobian = jacrev(scaled_outputs)(params, obs)  # {name: (outputs, *param shape)}
         return {
             name: jac.square().sum(dim=0).clamp(min=min_value) for name, jac in jacobian.items()
         }
@@ -208,8 +277,6 @@ def gaussian_fisher_diagonal(
 def squashed_gaussian_log_prob(mean: Tensor, log_std: Tensor, actions: Tensor) -> Tensor:
     """``log π(a | s)`` of SB3's tanh-squashed diagonal Gaussian (pre-tanh ``mean, log_std``),
     tanh correction included, for ``actions`` in (−1, 1); shape of the batch."""
-    from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
-
     distribution = SquashedDiagGaussianDistribution(mean.shape[-1])
     return distribution.proba_distribution(mean, log_std).log_prob(actions)
 
@@ -220,6 +287,11 @@ def sb3_gaussian_params(actor: nn.Module, obs: Tensor) -> tuple[Tensor, Tensor]:
 
     gSDE actors are refused: their log-std is a parameter matrix, not a per-state log-std.
     """
+    if not hasattr(actor, "get_action_dist_params"):
+        raise TypeError(
+            f"sb3_gaussian_params: {type(actor).__name__} has no get_action_dist_params (SAC's "
+            "actor has); for PPO's ActorCriticPolicy pass SB3PolicyPath(policy) as the network"
+        )
     mean, log_std, kwargs = actor.get_action_dist_params(obs)
     if kwargs:
         raise ValueError(
@@ -227,3 +299,69 @@ def sb3_gaussian_params(actor: nn.Module, obs: Tensor) -> tuple[Tensor, Tensor]:
             "per-state log-std; build the actor with use_sde=False"
         )
     return mean, log_std
+
+
+class SB3PolicyPath(nn.Module):
+    """The policy (actor) path of a Stable-Baselines3 ``ActorCriticPolicy`` (PPO, A2C) as a
+    network of its own, sharing the policy's modules: the features extractor the policy uses,
+    ``mlp_extractor.policy_net`` and ``action_net`` (here ``features_extractor``, ``latent_net``,
+    ``action_net``) and, for a Gaussian, the state-independent ``log_std``. The value path's
+    parameters are not among its parameters, so a regulariser given this network neither
+    anchors nor moves them (a features extractor shared by both paths is in both).
+
+    ``forward(obs (B, obs_dim...))`` is the action distribution there, as SB3 builds it:
+    :class:`GaussianParams` (``DiagGaussianDistribution``: mean from ``action_net``, the
+    ``log_std`` parameter broadcast to ``(B, A)``) or :class:`CategoricalParams` (the logits
+    from ``action_net``). Other distributions (gSDE, multi-discrete, Bernoulli) are refused.
+    """
+
+    def __init__(self, policy: ActorCriticPolicy) -> None:
+        super().__init__()
+        kind = type(policy.action_dist)
+        if kind not in (DiagGaussianDistribution, CategoricalDistribution):
+            raise ValueError(
+                f"SB3PolicyPath: {kind.__name__} is not supported; a DiagGaussianDistribution "
+                "(Box actions, use_sde=False) or a CategoricalDistribution (Discrete actions) is"
+            )
+        self.features_extractor = policy.pi_features_extractor
+        self.latent_net = policy.mlp_extractor.policy_net
+        self.action_net = policy.action_net
+        self.log_std = policy.log_std if kind is DiagGaussianDistribution else None
+        self.observation_space: spaces.Space = policy.observation_space
+        self.normalize_images = policy.normalize_images
+
+    def forward(self, obs: Tensor) -> PolicyParams:
+        obs = preprocess_obs(obs, self.observation_space, self.normalize_images)
+        out = self.action_net(self.latent_net(self.features_extractor(obs)))
+        if self.log_std is None:
+            return CategoricalParams(out)
+        return GaussianParams(out, self.log_std.expand_as(out))
+
+
+class SB3ValuePath(nn.Module):
+    """The value (critic) path of an SB3 ``ActorCriticPolicy``, the twin of
+    :class:`SB3PolicyPath`: the features extractor the value function uses,
+    ``mlp_extractor.value_net`` and ``value_net`` (here ``features_extractor``, ``latent_net``,
+    ``value_net``). ``forward(obs)`` is the value ``(B, 1)``."""
+
+    def __init__(self, policy: ActorCriticPolicy) -> None:
+        super().__init__()
+        self.features_extractor = policy.vf_features_extractor
+        self.latent_net = policy.mlp_extractor.value_net
+        self.value_net = policy.value_net
+        self.observation_space: spaces.Space = policy.observation_space
+        self.normalize_images = policy.normalize_images
+
+    def forward(self, obs: Tensor) -> Tensor:
+        obs = preprocess_obs(obs, self.observation_space, self.normalize_images)
+        return self.value_net(self.latent_net(self.features_extractor(obs)))
+
+
+def sb3_dist_params(network: nn.Module, obs: Tensor) -> PolicyParams:
+    """The action distribution of a Stable-Baselines3 policy network at ``obs``, the default
+    ``dist_params`` of the regularisers: for :class:`SB3PolicyPath` (PPO) its output, a Gaussian
+    or a categorical; otherwise SAC's ``Actor`` (anything with ``get_action_dist_params``), a
+    pre-tanh Gaussian (:func:`sb3_gaussian_params`)."""
+    if isinstance(network, SB3PolicyPath):
+        return network(obs)
+    return GaussianParams(*sb3_gaussian_params(network, obs))

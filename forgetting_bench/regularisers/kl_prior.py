@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from typing import Literal
 
 import torch
@@ -10,12 +11,8 @@ from torch import Tensor, nn
 from typing_extensions import override
 
 from forgetting_bench.errors import ConfigError
-from forgetting_bench.regularisers.base import PretrainData, Regulariser, strip_prefix
-from forgetting_bench.regularisers.functional import (
-    DistParams,
-    diag_gaussian_kl,
-    sb3_gaussian_params,
-)
+from forgetting_bench.regularisers.base import PretrainData, Regulariser, check_keys, strip_prefix
+from forgetting_bench.regularisers.functional import DistParams, kl, sb3_dist_params
 
 
 class KLToPrior(Regulariser):
@@ -25,25 +22,32 @@ class KLToPrior(Regulariser):
       (NetHack): ``coef = 0.5``, no decay.
     - ``mode="vpt"``: ``KL(π_θ ‖ π_pre)``, which *replaces* the entropy bonus (VPT's fine-tuning,
       coefficient ρ decayed over training): :attr:`replaces_entropy` is True, and an agent must
-      then drop its entropy term (SAC: no ``α·log π`` in the actor loss) while this is active.
+      then drop its entropy terms while this is active (SAC: no ``α·log π`` in the actor loss
+      nor in the critic's target, and α is not learned; PPO: no entropy bonus).
 
-    The KL is the closed-form one of the diagonal Gaussians, pre-tanh, summed over action
-    dimensions, averaged over the batch (nats). ``coef_t`` starts at ``coef`` and is multiplied
+    The KL is the closed-form one (of the diagonal Gaussians, pre-tanh, summed over action
+    dimensions; or of the categoricals), averaged over the batch (nats). ``coef_t`` starts at
+    ``coef`` and is multiplied
     by ``decay`` after every ``penalty`` call, never going below ``floor``: the ``k``-th call
     (from 0) uses ``max(coef·decay^k, floor)``.
 
     ``start`` keeps a frozen deep copy of the network (eval mode, no grad) as π_pre. The saved
     state holds that copy's ``state_dict`` and ``coef_t``. A fresh regulariser can be given
     ``load_state_dict(saved)`` without ``start``: the prior is then materialised at the first
-    ``penalty`` as a deep copy of the network passed there (which must have the prior's
-    architecture) loaded with the saved weights.
+    ``penalty`` (or by :meth:`verify`) as a deep copy of the network passed there (which must
+    have the prior's architecture) loaded with the saved weights. A strict load refuses keys
+    other than ``prior.*`` and ``coef_t``, a missing ``coef_t``, and prior weights that do not
+    match the network's keys; ``strict=False`` ignores other keys, starts a missing ``coef_t``
+    at ``coef`` and leaves the prior's weights that are missing at the network's.
 
     Args:
         coef: the initial coefficient (per nat).
         decay: the factor in (0, 1] applied after each call (1: constant).
         floor: the coefficient never decays below this (0 <= floor <= coef).
         mode: ``"kickstarting"`` or ``"vpt"``.
-        dist_params: ``(network, obs) -> (mean, log_std)`` pre-tanh; default SB3's SAC actor.
+        dist_params: ``(network, obs) -> PolicyParams`` (or a pre-tanh ``(mean, log_std)``);
+            default :func:`~forgetting_bench.regularisers.functional.sb3_dist_params` (SAC's
+            actor, PPO's policy path).
     """
 
     name = "kl"
@@ -54,7 +58,7 @@ class KLToPrior(Regulariser):
         decay: float = 1.0,
         floor: float = 0.0,
         mode: Literal["kickstarting", "vpt"] = "kickstarting",
-        dist_params: DistParams = sb3_gaussian_params,
+        dist_params: DistParams = sb3_dist_params,
     ) -> None:
         super().__init__(coef, "actor")
         if not 0 < decay <= 1:
@@ -69,6 +73,7 @@ class KLToPrior(Regulariser):
         """The coefficient the next ``penalty`` call uses."""
         self._prior: nn.Module | None = None
         self._pending: dict[str, Tensor] | None = None  # loaded weights awaiting a module
+        self._strict = True  # how the pending weights were loaded
 
     @property
     @override
@@ -83,21 +88,19 @@ class KLToPrior(Regulariser):
 
     @override
     def penalty(self, network: nn.Module, observations: Tensor) -> Tensor:
-        if self._prior is None and self._pending is not None:
-            self._prior = _frozen_copy(network)
-            self._prior.load_state_dict(self._pending)
-            self._pending = None
+        if self._pending is not None:
+            self.verify(network)
         prior = self._started(self._prior)
         with torch.no_grad():
-            prior_mean, prior_log_std = self.dist_params(prior, observations)
-        mean, log_std = self.dist_params(network, observations)
+            prior_params = self.dist_params(prior, observations)
+        params = self.dist_params(network, observations)
         if self.mode == "kickstarting":
-            kl = diag_gaussian_kl(prior_mean, prior_log_std, mean, log_std)
+            divergence = kl(prior_params, params)
         else:
-            kl = diag_gaussian_kl(mean, log_std, prior_mean, prior_log_std)
+            divergence = kl(params, prior_params)
         coef_t = self.coef_t
         self.coef_t = max(self.coef_t * self.decay, self.floor)
-        return coef_t * kl.mean()
+        return coef_t * divergence.mean()
 
     @override
     def state_dict(self) -> dict[str, Tensor]:
@@ -112,19 +115,36 @@ class KLToPrior(Regulariser):
         return state
 
     @override
-    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+    def load_state_dict(self, state: Mapping[str, Tensor], strict: bool = True) -> None:
         if not state:
             self._prior = self._pending = None
             self.coef_t = self.coef
             return
         prior_state = strip_prefix(state, "prior.")
-        if not prior_state or "coef_t" not in state:
-            raise KeyError("not a KLToPrior state: expected 'prior.*' tensors and 'coef_t'")
-        if self._prior is None:
-            self._pending = prior_state
-        else:
-            self._prior.load_state_dict(prior_state)
-        self.coef_t = float(state["coef_t"])
+        missing = [] if prior_state else ["prior.*"]
+        if strict and "coef_t" not in state:
+            missing.append("coef_t")
+        other = [key for key in state if not key.startswith("prior.") and key != "coef_t"]
+        check_keys(self, missing, other, strict)
+        self.coef_t = float(state["coef_t"]) if "coef_t" in state else self.coef
+        self._pending, self._strict = prior_state, strict
+        if self._prior is not None:  # started: into a copy of the prior it has
+            self.verify(self._prior)
+
+    @override
+    def verify(self, network: nn.Module) -> None:
+        if self._pending is None:
+            self._started(self._prior)
+            return
+        prior = _frozen_copy(network)
+        keys = prior.load_state_dict(self._pending, strict=False)
+        check_keys(
+            self,
+            [f"prior.{key}" for key in keys.missing_keys] if self._strict else (),
+            [f"prior.{key}" for key in keys.unexpected_keys],
+            self._strict,
+        )
+        self._prior, self._pending = prior, None
 
 
 def _frozen_copy(network: nn.Module) -> nn.Module:

@@ -4,15 +4,23 @@
 from __future__ import annotations
 
 from abc import abstractmethod
+from collections.abc import Mapping
+from typing import ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 from typing_extensions import override
 
-from forgetting_bench.errors import ConfigError
-from forgetting_bench.regularisers.base import PretrainData, Regulariser, require_data, strip_prefix
-from forgetting_bench.regularisers.functional import DistParams, sb3_gaussian_params
+from forgetting_bench.errors import CheckpointError, ConfigError
+from forgetting_bench.regularisers.base import (
+    PretrainData,
+    Regulariser,
+    check_keys,
+    require_data,
+    strip_prefix,
+)
+from forgetting_bench.regularisers.functional import DistParams, sb3_dist_params
 
 
 def seeded_subset(n: int, size: int, seed: int) -> Tensor:
@@ -73,22 +81,31 @@ class StateMemory:
         state["sampler_state"] = self._batches.get_state()
         return state
 
-    def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        """Restore what :meth:`state_dict` returned (``{}``: empty)."""
-        if not state:
-            self.rows = None
-            return
-        self.rows = strip_prefix(state, "memory.")
-        if not self.rows or "sampler_state" not in state:
-            raise KeyError("not a memory state: expected 'memory.*' tensors and 'sampler_state'")
-        self._batches.set_state(state["sampler_state"])
+    def load_state_dict(self, state: Mapping[str, Tensor]) -> None:
+        """Restore what :meth:`state_dict` returned (``{}``: empty); without ``sampler_state``
+        the batch generator goes on from where it is."""
+        rows = strip_prefix(state, "memory.")
+        if len({len(value) for value in rows.values()}) > 1:
+            lengths = {key: len(value) for key, value in rows.items()}
+            raise CheckpointError(f"memory state: columns of different lengths {lengths}")
+        self.rows = rows or None
+        if "sampler_state" in state:
+            self._batches.set_state(state["sampler_state"])
 
 
 class MemoryRegulariser(Regulariser):
     """Base of the regularisers that replay stored pre-training states with per-state targets
     (BC, BCEL): ``start`` fills a :class:`StateMemory` with what :meth:`_rows` returns for the
     kept states; ``penalty`` draws a batch of it; the memory is the saved state. Actor only.
+
+    The state is ``memory.<column>`` for each stored column (one of :attr:`columns`) and
+    ``sampler_state``; a strict load refuses missing and unexpected keys, ``strict=False``
+    ignores unexpected keys and a missing ``sampler_state`` (the batches then differ from the
+    saved run's), but never a missing column.
     """
+
+    columns: ClassVar[tuple[frozenset[str], ...]]
+    """The sets of columns a memory may store, one per kind of policy (Gaussian, categorical)."""
 
     def __init__(
         self,
@@ -96,7 +113,7 @@ class MemoryRegulariser(Regulariser):
         memory_size: int = 10_000,
         batch_size: int = 128,
         seed: int = 0,
-        dist_params: DistParams = sb3_gaussian_params,
+        dist_params: DistParams = sb3_dist_params,
     ) -> None:
         super().__init__(coef, "actor")
         self.memory = StateMemory(memory_size, batch_size, seed)
@@ -123,5 +140,14 @@ class MemoryRegulariser(Regulariser):
         return self.memory.state_dict()
 
     @override
-    def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        self.memory.load_state_dict(state)
+    def load_state_dict(self, state: Mapping[str, Tensor], strict: bool = True) -> None:
+        if not state:
+            self.memory.load_state_dict({})
+            return
+        stored = {key.removeprefix("memory.") for key in state if key.startswith("memory.")}
+        # The kind of memory the state is closest to names what is missing.
+        kind = max(self.columns, key=lambda columns: len(columns & stored))
+        wanted = {f"memory.{column}" for column in kind} | {"sampler_state"}
+        missing = wanted - state.keys() if strict else wanted - state.keys() - {"sampler_state"}
+        check_keys(self, missing, state.keys() - wanted, strict)
+        self.memory.load_state_dict({key: value for key, value in state.items() if key in wanted})

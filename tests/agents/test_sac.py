@@ -8,6 +8,7 @@ import torch
 from stable_baselines3 import SAC
 
 from forgetting_bench.agents.sac import RegularisedSAC
+from forgetting_bench.regularisers import KLToPrior
 from forgetting_bench.regularisers.base import PretrainData, Regulariser
 
 KWARGS = dict(
@@ -104,3 +105,35 @@ def test_a_penalty_changes_training_and_pulls_the_weights() -> None:
 def test_bad_regulariser_target_is_refused(target: str) -> None:
     with pytest.raises(ValueError, match="target must be"):
         Recording(1.0, target="head" + target)
+
+
+def _finetuned_with_kl(mode: str, ent_coef: float | str) -> RegularisedSAC:
+    """Fine-tuned from the start (the first 100 steps act at random) with KL to the prior."""
+    model = RegularisedSAC(
+        "MlpPolicy", gym.make("Pendulum-v1"), regularisers=[KLToPrior(0.5, mode=mode)],
+        ent_coef=ent_coef, **KWARGS,
+    )  # fmt: skip
+    model.start_finetuning()
+    model.learn(200)
+    return model
+
+
+def test_vpt_kl_replaces_every_entropy_term_and_alpha_is_not_learned() -> None:
+    # VPT-style KL takes the place of the soft terms of the actor loss and the critic's target:
+    # whatever alpha is (fixed small, fixed large, automatic), fine-tuning gives the same
+    # networks, and an automatic alpha keeps its initial value.
+    runs = {ent_coef: _finetuned_with_kl("vpt", ent_coef) for ent_coef in (0.1, 10.0, "auto")}
+    reference = _params(runs[0.1])
+    for ent_coef in (10.0, "auto"):
+        for name, value in _params(runs[ent_coef]).items():
+            assert torch.equal(value, reference[name]), (ent_coef, name)
+    for model in runs.values():
+        logged = model.logger.name_to_value
+        assert logged["train/ent_coef"] == 0 and "train/ent_coef_loss" not in logged
+        assert logged["reg/kl"] > 0
+    auto = runs["auto"]
+    assert torch.equal(auto.log_ent_coef.detach(), torch.zeros(1))  # log(1.0), SB3's initial
+    assert all(not state for state in auto.ent_coef_optimizer.state.values())  # never stepped
+    # The control: in kickstarting mode alpha does change training.
+    kick = [_params(_finetuned_with_kl("kickstarting", c)) for c in (0.1, 10.0)]
+    assert not torch.equal(kick[0]["critic.qf0.0.weight"], kick[1]["critic.qf0.0.weight"])

@@ -1,17 +1,24 @@
-"""Agents with their regulariser state round-trip through SB3's save/load, in safe formats."""
+"""Agents with their regulariser state round-trip through SB3's save/load, in safe formats, and
+zips go both ways between our agents and upstream SB3's."""
 
 from __future__ import annotations
 
+import io
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
+from stable_baselines3 import PPO, SAC
 
+from forgetting_bench.agents.checkpoint import load_training_state, save_training_state
 from forgetting_bench.agents.ppo import RegularisedPPO
+from forgetting_bench.agents.regularised import LEGACY_STATE_MEMBER, STATE_MEMBER
 from forgetting_bench.agents.sac import RegularisedSAC
-from forgetting_bench.errors import CheckpointError
+from forgetting_bench.errors import CheckpointError, CheckpointNotFoundError
 from forgetting_bench.regularisers import EWC, L2, BehaviouralCloning, KLToPrior
 from forgetting_bench.regularisers.base import PretrainData
 
@@ -48,7 +55,7 @@ def finetuned(tmp_path: Path) -> tuple[RegularisedSAC, Path]:
 def test_regulariser_state_round_trips(finetuned: tuple[RegularisedSAC, Path]) -> None:
     model, path = finetuned
     with zipfile.ZipFile(path) as archive:
-        assert "regulariser_state.pth" in archive.namelist()
+        assert "regulariser_state.pt" in archive.namelist()
     loaded = RegularisedSAC.load(path, env=gym.make("Pendulum-v1"), regularisers=_regularisers())
     assert loaded.finetuning and loaded.regulariser_names == ["l2", "ewc", "bc", "kl"]
     for a, b in zip(
@@ -76,17 +83,148 @@ def test_mismatched_regularisers_are_refused(finetuned: tuple[RegularisedSAC, Pa
 
 
 def test_missing_and_corrupt_files_give_one_clear_error(tmp_path: Path, finetuned) -> None:
-    with pytest.raises(CheckpointError, match="no saved agent at"):
+    # Each is a CheckpointError and also what SB3 raises (FileNotFoundError, ValueError).
+    with pytest.raises(CheckpointNotFoundError, match="no saved agent at") as missing:
         RegularisedSAC.load(tmp_path / "absent.zip")
+    assert isinstance(missing.value, FileNotFoundError) and isinstance(
+        missing.value, CheckpointError
+    )
     corrupt = tmp_path / "corrupt.zip"
     corrupt.write_bytes(b"not a zip at all")
-    with pytest.raises(CheckpointError, match="cannot load RegularisedSAC from"):
+    with pytest.raises(ValueError, match="cannot load RegularisedSAC from") as bad:
         RegularisedSAC.load(corrupt)
+    assert isinstance(bad.value, CheckpointError)
     _, path = finetuned
     truncated = tmp_path / "truncated.zip"
     truncated.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
     with pytest.raises(CheckpointError):
         RegularisedSAC.load(truncated, regularisers=_regularisers())
+    with pytest.raises(CheckpointError, match="a directory, not a saved agent") as directory:
+        RegularisedSAC.load(tmp_path)
+    assert not isinstance(directory.value, OSError) and "\n" not in str(directory.value)
+
+
+def test_a_missing_checkpoint_file_is_a_file_not_found_error(finetuned, tmp_path: Path) -> None:
+    model, _ = finetuned
+    save_training_state(model, tmp_path)
+    (tmp_path / "replay_buffer.pkl").unlink()
+    with pytest.raises(CheckpointNotFoundError, match=r"replay_buffer\.pkl") as error:
+        load_training_state(RegularisedSAC, tmp_path, gym.make("Pendulum-v1"), _regularisers())
+    assert isinstance(error.value, FileNotFoundError)
+
+
+def _edit_state(
+    path: Path, out: Path, edit: Callable[[dict], None], member: str = STATE_MEMBER
+) -> None:
+    """Copy the zip at ``path`` to ``out`` with its regulariser state passed through ``edit``
+    and stored as ``member``."""
+    with zipfile.ZipFile(path) as archive, zipfile.ZipFile(out, "w") as copy:
+        for info in archive.infolist():
+            if info.filename != STATE_MEMBER:
+                copy.writestr(info, archive.read(info))
+        state = torch.load(io.BytesIO(archive.read(STATE_MEMBER)), weights_only=True)
+        edit(state)
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        copy.writestr(member, buffer.getvalue())
+
+
+def test_a_partial_or_foreign_regulariser_state_is_refused(finetuned, tmp_path: Path) -> None:
+    model, path = finetuned
+    env = gym.make("Pendulum-v1")
+    partial = tmp_path / "partial.zip"
+    _edit_state(path, partial, lambda state: state.pop("0.l2.anchor.mu.bias"))
+    with pytest.raises(CheckpointError, match=r"missing key\(s\) '0\.l2\.anchor\.mu\.bias'"):
+        RegularisedSAC.load(partial, env=env, regularisers=_regularisers())
+    # Lenient: loads what fits (mu.bias is no longer protected).
+    lenient = RegularisedSAC.load(partial, env=env, regularisers=_regularisers(), strict=False)
+    obs = torch.randn(8, 3)
+    l2, l2_lenient = model.regularisers[0], lenient.regularisers[0]
+    assert 0 < l2_lenient.penalty(lenient.actor, obs) < l2.penalty(model.actor, obs)
+    foreign = tmp_path / "foreign.zip"
+    _edit_state(path, foreign, lambda state: state.update({"4.ewc.fisher.x": torch.ones(1)}))
+    with pytest.raises(CheckpointError, match=r"unexpected key\(s\) '4\.ewc\.fisher\.x'"):
+        RegularisedSAC.load(foreign, env=env, regularisers=_regularisers())
+    RegularisedSAC.load(foreign, env=env, regularisers=_regularisers(), strict=False)
+
+
+def test_a_zip_of_the_legacy_layout_loads(finetuned, tmp_path: Path) -> None:
+    # Before regulariser_state.pt, the state was an SB3 .pth member, which SB3 cannot load.
+    model, path = finetuned
+    legacy = tmp_path / "legacy.zip"
+    _edit_state(path, legacy, lambda state: None, member=LEGACY_STATE_MEMBER)
+    loaded = RegularisedSAC.load(legacy, env=gym.make("Pendulum-v1"), regularisers=_regularisers())
+    obs = torch.randn(8, 3)
+    assert _penalties(loaded, obs) == pytest.approx(_penalties(model, obs), rel=1e-6)
+
+
+SAC_KWARGS = {k: v for k, v in KWARGS.items() if k != "seed"}
+
+
+def _same_weights(a, b) -> None:
+    mine, theirs = a.policy.state_dict(), b.policy.state_dict()
+    assert mine.keys() == theirs.keys()
+    for name in mine:
+        assert torch.equal(mine[name], theirs[name]), name
+
+
+def test_an_upstream_sac_zip_fine_tunes_with_regularisers(tmp_path: Path) -> None:
+    # A plain SB3 agent (a user's own, an RL Zoo one) is a pre-trained model like ours.
+    upstream = SAC("MlpPolicy", "Pendulum-v1", seed=0, **SAC_KWARGS)
+    upstream.learn(100)
+    upstream.save(tmp_path / "upstream")
+    env = gym.make("Pendulum-v1")
+    model = RegularisedSAC.load(tmp_path / "upstream", env=env, regularisers=_regularisers())
+    _same_weights(model, upstream)
+    assert not model.finetuning and model.regulariser_names == ["l2", "ewc", "bc", "kl"]
+    states = torch.as_tensor(upstream.replay_buffer.observations[:100, 0])
+    model.start_finetuning(PretrainData(states))
+    assert all(abs(p) < 1e-6 for p in _penalties(model, states))
+    model.learn(300, reset_num_timesteps=False)
+    logged = model.logger.name_to_value
+    assert all(logged[f"reg/{name}"] > 0 for name in ("l2", "ewc", "bc", "kl"))
+    assert all(p > 0 for p in _penalties(model, states))
+
+
+def test_an_upstream_ppo_zip_fine_tunes_with_regularisers(tmp_path: Path) -> None:
+    ppo_kwargs = dict(n_steps=64, batch_size=32, n_epochs=2, policy_kwargs=dict(net_arch=[16]))
+    upstream = PPO("MlpPolicy", "CartPole-v1", seed=0, device="cpu", **ppo_kwargs)
+    upstream.learn(64)
+    upstream.save(tmp_path / "upstream")
+    regs = [L2(1.0), EWC(100.0, n_states=64), BehaviouralCloning(memory_size=64), KLToPrior()]
+    model = RegularisedPPO.load(
+        tmp_path / "upstream", env=gym.make("CartPole-v1"), regularisers=regs
+    )
+    _same_weights(model, upstream)
+    model.start_finetuning(PretrainData(torch.randn(64, 4)))
+    model.learn(128, reset_num_timesteps=False)
+    assert all(model.logger.name_to_value[f"reg/{reg.name}"] > 0 for reg in regs)
+
+
+def test_our_zips_load_in_upstream_sb3(finetuned, tmp_path: Path) -> None:
+    # Without regularisers our zip is upstream's: the same objects, loadable by SAC.load.
+    plain = RegularisedSAC("MlpPolicy", "Pendulum-v1", **KWARGS)
+    upstream = SAC("MlpPolicy", "Pendulum-v1", **KWARGS)
+    assert plain.get_parameters().keys() == upstream.get_parameters().keys()
+    plain.learn(60)
+    plain.save(tmp_path / "plain.zip")
+    with zipfile.ZipFile(tmp_path / "plain.zip") as archive:
+        assert STATE_MEMBER not in archive.namelist()
+    _same_weights(SAC.load(tmp_path / "plain.zip"), plain)
+    # With regularisers too: upstream ignores their state.
+    model, path = finetuned
+    _same_weights(SAC.load(path, env=gym.make("Pendulum-v1")), model)
+    ppo = RegularisedPPO(
+        "MlpPolicy", "CartPole-v1", n_steps=32, batch_size=16, seed=0, device="cpu"
+    )
+    assert ppo.get_parameters().keys() == {"policy", "policy.optimizer"}
+    ppo.save(tmp_path / "ppo.zip")
+    loaded = PPO.load(tmp_path / "ppo.zip")
+    _same_weights(loaded, ppo)
+    np.testing.assert_equal(
+        loaded.predict(np.zeros(4), deterministic=True)[0],
+        ppo.predict(np.zeros(4), deterministic=True)[0],
+    )
 
 
 def test_ppo_round_trips_its_regulariser_state(tmp_path: Path) -> None:
@@ -99,6 +237,7 @@ def test_ppo_round_trips_its_regulariser_state(tmp_path: Path) -> None:
     model.save(tmp_path / "ppo")
     loaded = RegularisedPPO.load(tmp_path / "ppo", regularisers=[L2(1.0)])
     obs = torch.randn(4, 4)
-    assert loaded.regularisers[0].penalty(loaded.policy, obs).item() == pytest.approx(
-        model.regularisers[0].penalty(model.policy, obs).item()
+    (reg,), (reg_loaded,) = model.regularisers, loaded.regularisers
+    assert reg_loaded.penalty(loaded.network_for(reg_loaded), obs).item() == pytest.approx(
+        reg.penalty(model.network_for(reg), obs).item()
     )

@@ -11,10 +11,15 @@ from torch import nn
 from torch.distributions import Categorical, Independent, Normal, kl_divergence
 
 from forgetting_bench.regularisers.functional import (
+    CategoricalParams,
+    GaussianParams,
+    SB3PolicyPath,
     categorical_kl,
     diag_gaussian_kl,
-    gaussian_fisher_diagonal,
+    fisher_diagonal,
+    kl,
     l2_penalty,
+    sb3_dist_params,
     sb3_gaussian_params,
 )
 
@@ -125,7 +130,7 @@ def states() -> torch.Tensor:
 
 def test_gaussian_fisher_matches_brute_force(mlp: _GaussianMLP, states: torch.Tensor) -> None:
     # batch_size 7 does not divide 20: the chunking must not change the average.
-    fisher = gaussian_fisher_diagonal(mlp, states, _mlp_params, batch_size=7)
+    fisher = fisher_diagonal(mlp, states, _mlp_params, batch_size=7)
     expected = _brute_force_fisher(mlp, states, var_eps=1e-6, clip=True)
     assert (
         fisher.keys()
@@ -146,7 +151,7 @@ def test_gaussian_fisher_without_eps_is_the_textbook_formula(
     mlp: _GaussianMLP, states: torch.Tensor
 ) -> None:
     """Σ_d (∂μ_d)²/σ_d² + 2 (∂ log σ_d)², computed from the jacobians of the whole batch."""
-    fisher = gaussian_fisher_diagonal(mlp, states, _mlp_params, min_value=0.0, var_eps=0.0)
+    fisher = fisher_diagonal(mlp, states, _mlp_params, min_value=0.0, var_eps=0.0)
     params = dict(mlp.body.named_parameters())
 
     def outputs(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -165,7 +170,7 @@ def test_gaussian_fisher_without_eps_is_the_textbook_formula(
 def test_gaussian_fisher_clips_each_example_from_below(
     mlp: _GaussianMLP, states: torch.Tensor
 ) -> None:
-    fisher = gaussian_fisher_diagonal(mlp, states, _mlp_params)
+    fisher = fisher_diagonal(mlp, states, _mlp_params)
     unclipped = _brute_force_fisher(mlp, states, var_eps=1e-6, clip=False)
     # ReLU units that are off for some states give per-example entries under the clip there.
     assert (unclipped["body.0.weight"] < 1e-5).any()
@@ -175,14 +180,14 @@ def test_gaussian_fisher_clips_each_example_from_below(
 
 
 def test_gaussian_fisher_restricted_to_names(mlp: _GaussianMLP, states: torch.Tensor) -> None:
-    some = gaussian_fisher_diagonal(mlp, states, _mlp_params, names={"body.2.bias", "frozen"})
-    full = gaussian_fisher_diagonal(mlp, states, _mlp_params)
+    some = fisher_diagonal(mlp, states, _mlp_params, names={"body.2.bias", "frozen"})
+    full = fisher_diagonal(mlp, states, _mlp_params)
     assert some.keys() == {"body.2.bias"}  # frozen: does not require grad
     # No graph into the parameters left out, which the outputs also depend on.
     assert not some["body.2.bias"].requires_grad
-    assert gaussian_fisher_diagonal(mlp, states, _mlp_params, names={"frozen"}) == {}
+    assert fisher_diagonal(mlp, states, _mlp_params, names={"frozen"}) == {}
     with pytest.raises(KeyError, match="typo"):
-        gaussian_fisher_diagonal(mlp, states, _mlp_params, names={"typo"})
+        fisher_diagonal(mlp, states, _mlp_params, names={"typo"})
     torch.testing.assert_close(some["body.2.bias"], full["body.2.bias"], rtol=1e-12, atol=0)
 
 
@@ -200,3 +205,81 @@ def test_sb3_gaussian_params_of_a_sac_actor() -> None:
     sde_actor = Actor(_box(3), _box(2), [16], FlattenExtractor(_box(3)), 3, use_sde=True)
     with pytest.raises(ValueError, match="gSDE"):
         sb3_gaussian_params(sde_actor, obs)
+
+
+def test_kl_dispatches_on_the_kind_of_distribution() -> None:
+    gen = torch.Generator().manual_seed(5)
+    mean, log_std, logits = torch.randn(3, 4, 2, generator=gen)
+    gaussian = GaussianParams(mean, log_std)
+    torch.testing.assert_close(
+        kl(gaussian, (mean + 1, log_std)), diag_gaussian_kl(mean, log_std, mean + 1, log_std)
+    )  # a plain (mean, log_std) pair is a Gaussian
+    torch.testing.assert_close(
+        kl(CategoricalParams(logits), CategoricalParams(2 * logits)),
+        categorical_kl(logits, 2 * logits),
+    )
+    with pytest.raises(TypeError, match="GaussianParams but q is CategoricalParams"):
+        kl(gaussian, CategoricalParams(logits))
+
+
+class _CategoricalMLP(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.body = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 4))
+
+    def forward(self, obs: torch.Tensor) -> CategoricalParams:
+        return CategoricalParams(self.body(obs))
+
+
+def test_categorical_fisher_matches_brute_force(states: torch.Tensor) -> None:
+    # F(s) = Σ_a π(a|s) (∂ log π(a|s)/∂θ)², clipped per example at 1e-5, averaged.
+    torch.manual_seed(0)
+    network = _CategoricalMLP().double()
+    fisher = fisher_diagonal(network, states, lambda net, obs: net(obs), batch_size=7)
+    named = dict(network.named_parameters())
+    expected = {name: torch.zeros_like(p) for name, p in named.items()}
+    for obs in states:
+        log_prob = torch.log_softmax(network(obs.unsqueeze(0)).logits[0], dim=-1)
+        example = {name: torch.zeros_like(p) for name, p in named.items()}
+        for a in range(4):
+            grads = torch.autograd.grad(log_prob[a], list(named.values()), retain_graph=True)
+            for name, grad in zip(named, grads, strict=True):
+                example[name] += log_prob[a].exp().detach() * grad.square()
+        for name in named:
+            expected[name] += example[name].clamp(min=1e-5) / len(states)
+    assert fisher.keys() == expected.keys()
+    for name in expected:
+        torch.testing.assert_close(fisher[name], expected[name], rtol=1e-10, atol=1e-14)
+
+
+def _ppo_policy(action_space: spaces.Space):
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    torch.manual_seed(0)
+    return ActorCriticPolicy(_box(3), action_space, lambda _: 1e-3, net_arch=[8])
+
+
+@pytest.mark.parametrize("action_space", [_box(2), spaces.Discrete(3)], ids=["box", "discrete"])
+def test_sb3_policy_path_is_the_distribution_sb3_builds(action_space: spaces.Space) -> None:
+    policy = _ppo_policy(action_space)
+    obs = torch.randn(6, 3)
+    params = sb3_dist_params(SB3PolicyPath(policy), obs)
+    dist = policy.get_distribution(obs).distribution
+    if isinstance(action_space, spaces.Box):
+        assert isinstance(params, GaussianParams)
+        torch.testing.assert_close(params.mean, dist.mean, rtol=0, atol=0)
+        torch.testing.assert_close(params.log_std.exp(), dist.stddev)
+        assert params.log_std.shape == (6, 2)
+    else:
+        assert isinstance(params, CategoricalParams)
+        torch.testing.assert_close(torch.log_softmax(params.logits, -1), dist.logits)
+    with pytest.raises(TypeError, match="SB3PolicyPath"):
+        sb3_gaussian_params(policy, obs)  # the whole ActorCriticPolicy is not a network of ours
+
+
+def test_sb3_policy_path_refuses_gsde() -> None:
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    policy = ActorCriticPolicy(_box(3), _box(2), lambda _: 1e-3, net_arch=[8], use_sde=True)
+    with pytest.raises(ValueError, match="StateDependentNoiseDistribution"):
+        SB3PolicyPath(policy)

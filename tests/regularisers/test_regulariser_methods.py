@@ -3,18 +3,20 @@ gradients only where intended, exact save/load round trips, and each method's ow
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import torch
 from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.sac.policies import Actor
 from torch import nn
 from torch.distributions import Independent, Normal
 
-from forgetting_bench.errors import ConfigError
+from forgetting_bench.errors import ConfigError, IncompatibleStateError
 from forgetting_bench.regularisers import (
     EWC,
     L2,
@@ -25,8 +27,9 @@ from forgetting_bench.regularisers import (
     NotStartedError,
     PretrainData,
     Regulariser,
+    SB3PolicyPath,
     diag_gaussian_kl,
-    gaussian_fisher_diagonal,
+    fisher_diagonal,
     sb3_gaussian_params,
     shared_parameters,
 )
@@ -74,16 +77,21 @@ def _perturb(network: nn.Module, scale: float = 0.1) -> None:
             param.add_(scale * torch.randn(param.shape, generator=gen))
 
 
-def test_registry_names_every_method() -> None:
-    expected = {
-        "l2": L2,
-        "ewc": EWC,
-        "bc": BehaviouralCloning,
-        "kl": KLToPrior,
-        "bcel": BCExpertLogLikelihood,
-    }
-    assert expected == REGULARISERS
-    assert {cls.name for cls in REGULARISERS.values()} == set(REGULARISERS)
+@pytest.mark.parametrize("name", list(REGULARISERS))
+def test_registry_entries_build_start_and_round_trip(
+    name: str, actor: Actor, data: PretrainData, online: torch.Tensor
+) -> None:
+    # The registry's name is the method's own (what it logs as reg/<name>), it builds with its
+    # defaults alone (as a matrix file's bare method does), and its state survives a round trip.
+    cls = REGULARISERS[name]
+    assert cls.name == name
+    reg = cls()
+    reg.start(actor, data)
+    _perturb(actor)
+    fresh = cls()
+    fresh.load_state_dict(reg.state_dict())
+    assert torch.equal(fresh.penalty(actor, online), reg.penalty(actor, online))
+    assert set(REGULARISERS) == set(FACTORIES)  # every method is under the invariant tests
 
 
 @pytest.mark.parametrize("name", ZERO_AT_ANCHOR)
@@ -200,7 +208,7 @@ def test_ewc_uses_the_fisher_of_the_pretrained_actor(
 ) -> None:
     reg = EWC(coef=100.0, n_states=1000)  # more than the 300 states: all are used
     reg.start(actor, data)
-    fisher = gaussian_fisher_diagonal(actor, data.observations, sb3_gaussian_params)
+    fisher = fisher_diagonal(actor, data.observations, sb3_gaussian_params)
     assert reg.fisher.keys() == fisher.keys()
     for name in fisher:
         torch.testing.assert_close(reg.fisher[name], fisher[name])
@@ -338,3 +346,113 @@ def test_bcel_penalty_falls_as_the_mean_moves_to_the_expert(
 def test_bcel_needs_expert_actions(actor: Actor, data: PretrainData) -> None:
     with pytest.raises(ValueError, match="expert"):
         BCExpertLogLikelihood().start(actor, PretrainData(data.observations))
+
+
+def _variants(state: dict[str, torch.Tensor]) -> list[tuple[str, dict[str, torch.Tensor]]]:
+    """One state per key with that key dropped."""
+    return [(key, {k: v for k, v in state.items() if k != key}) for key in state]
+
+
+@pytest.mark.parametrize("name", list(FACTORIES))
+def test_a_state_missing_any_key_is_refused(
+    name: str, actor: Actor, data: PretrainData, online: torch.Tensor
+) -> None:
+    # As torch's load_state_dict: the error names the key, at load or, for what depends on the
+    # network (L2/EWC anchors, the prior's weights), at verify (and so at the first penalty).
+    reg = FACTORIES[name]()
+    reg.start(actor, data)
+    for key, partial in _variants(reg.state_dict()):
+        fresh = FACTORIES[name]()
+        with pytest.raises(IncompatibleStateError, match=re.escape(f"missing key(s) '{key}'")):
+            fresh.load_state_dict(partial)
+            fresh.penalty(actor, online)
+    assert issubclass(IncompatibleStateError, RuntimeError)  # what torch raises
+
+
+@pytest.mark.parametrize("name", list(FACTORIES))
+def test_a_state_with_an_unexpected_key_is_refused_unless_lenient(
+    name: str, actor: Actor, data: PretrainData, online: torch.Tensor
+) -> None:
+    reg = FACTORIES[name]()
+    reg.start(actor, data)
+    foreign = {**reg.state_dict(), "fisher.typo": torch.ones(1)}
+    if name == "ewc":  # EWC saves fisher.*: a Fisher without its anchor
+        with pytest.raises(IncompatibleStateError, match=re.escape("missing key(s) 'anchor.typo'")):
+            FACTORIES[name]().load_state_dict(foreign)
+    else:
+        with pytest.raises(
+            IncompatibleStateError, match=re.escape("unexpected key(s) 'fisher.typo'")
+        ):
+            FACTORIES[name]().load_state_dict(foreign)
+    lenient = FACTORIES[name]()
+    lenient.load_state_dict(foreign, strict=False)
+    assert torch.equal(lenient.penalty(actor, online), reg.penalty(actor, online))
+
+
+@pytest.mark.parametrize("name", ["l2", "ewc"])
+def test_anchors_of_another_network_are_refused(
+    name: str, actor: Actor, data: PretrainData
+) -> None:
+    reg = FACTORIES[name]()
+    reg.start(actor, data)
+    renamed = {key.replace("mu.", "head."): value for key, value in reg.state_dict().items()}
+    fresh = FACTORIES[name]()
+    fresh.load_state_dict(renamed)
+    with pytest.raises(IncompatibleStateError) as error:
+        fresh.verify(actor)
+    assert (
+        "anchor.mu.weight" in error.value.missing and "anchor.head.weight" in error.value.unexpected
+    )
+
+
+def test_a_lenient_l2_keeps_the_anchors_it_is_given(actor: Actor, online: torch.Tensor) -> None:
+    # The review's case: all anchors but one. Strict refuses; lenient protects the others only.
+    reg = L2(coef=1.0)
+    reg.start(actor, None)
+    with torch.no_grad():
+        for param in actor.parameters():
+            param.add_(0.1)
+    partial = {k: v for k, v in reg.state_dict().items() if k != "anchor.mu.bias"}
+    assert len(partial) == len(reg.state_dict()) - 1
+    strict = L2(coef=1.0)
+    strict.load_state_dict(partial)
+    with pytest.raises(IncompatibleStateError, match=re.escape("'anchor.mu.bias'")):
+        strict.penalty(actor, online)
+    lenient = L2(coef=1.0)
+    lenient.load_state_dict(partial, strict=False)
+    n_bias = actor.mu.bias.numel()
+    torch.testing.assert_close(
+        lenient.penalty(actor, online), reg.penalty(actor, online) - 0.01 * n_bias
+    )
+
+
+def _ppo_path(action_space: spaces.Space) -> SB3PolicyPath:
+    torch.manual_seed(0)
+    policy = ActorCriticPolicy(_box(OBS_DIM), action_space, lambda _: 1e-3, net_arch=[16])
+    return SB3PolicyPath(policy)
+
+
+@pytest.mark.parametrize("name", ["l2", "ewc", "bc", "kl"])
+@pytest.mark.parametrize(
+    "action_space", [_box(ACT_DIM), spaces.Discrete(3)], ids=["box", "discrete"]
+)
+def test_methods_on_ppo_policy_paths(
+    name: str, action_space: spaces.Space, data: PretrainData, online: torch.Tensor, tmp_path: Path
+) -> None:
+    # PPO's Gaussian (state-independent log-std) and categorical policies, out of the box.
+    path = _ppo_path(action_space)
+    reg = FACTORIES[name]()
+    reg.start(path, data)
+    assert abs(reg.penalty(path, online).item()) < 1e-6
+    _perturb(path)
+    assert reg.penalty(path, online).item() > 1e-4
+    torch.save(reg.state_dict(), tmp_path / "reg.pt")
+    fresh = FACTORIES[name]()
+    fresh.load_state_dict(torch.load(tmp_path / "reg.pt", weights_only=True))
+    fresh.verify(path)
+    assert torch.equal(fresh.penalty(path, online), reg.penalty(path, online))
+
+
+def test_bcel_refuses_ppo_policies(data: PretrainData) -> None:
+    with pytest.raises(ConfigError, match="squashed"):
+        BCExpertLogLikelihood().start(_ppo_path(_box(ACT_DIM)), data)
