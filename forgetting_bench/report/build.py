@@ -149,30 +149,18 @@ def _robotic_section(results: Results, settings: list[robotic.Setting], out: Pat
         "fine-tuning; 0 is no better than training from scratch, 1 is solved from the start, "
         "negative is worse than scratch, — is no reference to compare with.",
         "",
-        "### Forward-transfer references",
-        "",
-        "A setting is measured against the scratch runs on the same sequence that differ from it "
-        "only in parameters a scratch run does not depend on.",
-        "",
-        *_table_block(robotic.reference_table(settings), out, "robotic_references"),
     ]
     transfer = robotic.sequence_transfer_table(results, settings)
     per_stage = robotic.stage_transfer_table(results, settings)
-    lines += [
-        "### Forward transfer, whole sequence (FPC Table 4's shape)",
-        "",
-        f"Two rows per setting: `{robotic.WHOLE_SEQUENCE['success']}` is FPC's measure, "
-        f"`{robotic.WHOLE_SEQUENCE['all_solved']}` the stricter one.",
-        "",
-        *_table_block(
-            interval_table(transfer, "setting", "method"), out, "robotic_forward_transfer"
-        ),
-        "### Forward transfer per stage (FPC Table 5's shape)",
-        "",
-        *_table_block(
-            interval_table(per_stage, "setting", "method"), out, "robotic_stage_transfer"
-        ),
-    ]
+    if any(s.reference is not None for s in settings):
+        lines += _transfer_blocks(settings, transfer, per_stage, out)
+    else:
+        lines += [
+            "No setting has a `scratch` reference (a `scratch` run on the same sequence that "
+            "differs from it only in parameters a scratch run does not depend on): forward "
+            "transfer is not computed; run `scratch` too.",
+            "",
+        ]
     forgetting = robotic.forgetting_table(results, settings)
     if len(forgetting):
         lines += [
@@ -190,6 +178,33 @@ def _robotic_section(results: Results, settings: list[robotic.Setting], out: Pat
     for index, setting in enumerate(settings):
         lines += _setting_figures(results, setting, index, fpc, per_stage, out)
     return lines
+
+
+def _transfer_blocks(
+    settings: list[robotic.Setting], transfer: pd.DataFrame, per_stage: pd.DataFrame, out: Path
+) -> list[str]:
+    """The references and the forward-transfer tables (whole sequence, per stage)."""
+    return [
+        "### Forward-transfer references",
+        "",
+        "A setting is measured against the scratch runs on the same sequence that differ from it "
+        "only in parameters a scratch run does not depend on.",
+        "",
+        *_table_block(robotic.reference_table(settings), out, "robotic_references"),
+        "### Forward transfer, whole sequence (FPC Table 4's shape)",
+        "",
+        f"Two rows per setting: `{robotic.WHOLE_SEQUENCE['success']}` is FPC's measure, "
+        f"`{robotic.WHOLE_SEQUENCE['all_solved']}` the stricter one.",
+        "",
+        *_table_block(
+            interval_table(transfer, "setting", "method"), out, "robotic_forward_transfer"
+        ),
+        "### Forward transfer per stage (FPC Table 5's shape)",
+        "",
+        *_table_block(
+            interval_table(per_stage, "setting", "method"), out, "robotic_stage_transfer"
+        ),
+    ]
 
 
 def _setting_figures(

@@ -281,3 +281,14 @@ def test_a_failed_build_leaves_the_earlier_report_whole_and_no_staging(
     assert not (results / "report" / "stale.txt").exists()
     assert "bc" in _table(results, "robotic_forward_transfer").columns
     shutil.rmtree(results / "report")
+
+
+def test_without_any_scratch_run_the_report_says_why_there_is_no_forward_transfer(
+    tmp_path: Path,
+) -> None:
+    _main_cells(tmp_path, methods=("finetune", "bc"))  # the README's main job: FT against BC
+    page = build_report(tmp_path).read_text()
+    assert "No setting has a `scratch` reference" in page
+    assert "robotic settings without a scratch reference: 1 — " in page.split("## ")[0]
+    assert not (tmp_path / "report" / "tables" / "robotic_forward_transfer.csv").exists()
+    assert (tmp_path / "report" / "tables" / "robotic_forgetting.csv").is_file()
