@@ -79,6 +79,7 @@ class Setting:
 
 
 def _sequence_key(sequence: TaskSequence) -> tuple:
+    """What identifies a sequence (not its description, which recorded sequences leave out)."""
     return sequence.name, sequence.version, sequence.stages, sequence.pretrained
 
 
@@ -120,7 +121,8 @@ def _reference(setting: Setting, settings: list[Setting]) -> Reference | None:
     the fewest parameters (itself if it has scratch runs), ties broken by name."""
     candidates = []
     for other in settings:
-        if "scratch" not in other.methods or other.sequence != setting.sequence:
+        same = _sequence_key(other.sequence) == _sequence_key(setting.sequence)
+        if "scratch" not in other.methods or not same:
             continue
         names = setting.params.keys() | other.params.keys()
         differs = tuple(sorted(k for k in names if setting.params.get(k) != other.params.get(k)))

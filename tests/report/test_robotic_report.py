@@ -170,6 +170,17 @@ def test_stages_come_from_the_sequence_each_cell_recorded(tmp_path: Path) -> Non
     assert "today's `sequences/main.toml` (version 1)" in status
 
 
+def test_a_cell_that_recorded_its_sequence_is_a_reference_for_one_that_did_not(
+    tmp_path: Path,
+) -> None:
+    _write(tmp_path, "scratch", robotic_config("scratch", 0), LEVEL["scratch"])
+    legacy = robotic_config("finetune", 0, reset_last_layer="actor")
+    del legacy["resolved"]  # the same sequence, read from today's file
+    _write(tmp_path, "finetune", legacy, LEVEL["finetune"])
+    settings = {s.name: s for s in find_settings(load_results(tmp_path))}
+    assert settings["reset_last_layer=actor"].reference.setting == "reset_last_layer=none"
+
+
 def test_cells_from_different_commits_or_code_are_warned_about(tmp_path: Path) -> None:
     for seed, commit, code in ((0, "abc123", "c1"), (1, "abc123", "c1"), (2, "def456+dirty", "c2")):
         _write(tmp_path, f"cell-{seed}", robotic_config("scratch", seed), 0.4,
