@@ -1,21 +1,24 @@
 """The ``forgetting-bench`` command: parses arguments and calls library functions, nothing more.
 
 Exit status: 0 success, 1 some matrix cells failed, 2 bad input (one line on stderr, nothing
-written), 130 interrupted.
+written), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import signal
 import sys
+import threading
 import typing
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
 from forgetting_bench import __version__
-from forgetting_bench.errors import ConfigError, ForgettingBenchError
+from forgetting_bench.errors import ConfigError, ForgettingBenchError, RunDirectoryError
 
 PROG = "forgetting-bench"
 
@@ -88,10 +91,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "matrix",
         metavar="MATRIX_FILE_OR_PRESET",
-        help="a shipped matrix name (see `list presets`) or a .toml file, optionally :PRESET",
+        help="a shipped matrix name (see `list presets`) or a .toml file, optionally :PRESET "
+        "(default: the matrix's default preset, marked in `list presets`)",
     )
     p.add_argument(
         "--out", required=True, type=Path, help="results directory (created; reruns resume)"
+    )
+    p.add_argument(
+        "--add",
+        action="store_true",
+        help="run into a results directory that holds another matrix or preset (both are then "
+        "recorded in its matrix.json and reported); without it such a run is refused",
     )
     p.add_argument(
         "--workers", type=_positive_int, default=1, help="cells running at once (default: 1)"
@@ -156,12 +166,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
 
-    p = sub.add_parser("mdp", help="fine-tune the two-state MDP by gradient ascent (SPEC 1.1)")
+    p = sub.add_parser(
+        "mdp", help="fine-tune the two-state MDP by gradient ascent (FPC Fig. 2, App. A)"
+    )
     _add_config_options(p, MDPConfig)
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
     p = sub.add_parser(
-        "apple", help="pre-train and fine-tune on AppleRetrieval with REINFORCE (SPEC 1.2)"
+        "apple",
+        help="pre-train and fine-tune on AppleRetrieval with REINFORCE (FPC App. A.1, Algorithm 1)",
     )
     _add_config_options(p, AppleConfig)
     p.add_argument(
@@ -209,10 +222,52 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 def _check_out_dir(path: Path) -> None:
+    """``path`` is a directory or can be made one: not a file, nor below one."""
     if path.exists() and not path.is_dir():
         raise ConfigError(
             f"output path {str(path)!r} exists and is not a directory; give a directory"
         )
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(
+                    f"output path {str(path)!r} is below {str(parent)!r}, which is not a "
+                    "directory; give a directory"
+                )
+            return
+
+
+def _os_error(error: OSError) -> str:
+    """An OSError in one line, naming its path."""
+    where = f": {error.filename!r}" if error.filename is not None else ""
+    return f"{error.strerror or error}{where}"
+
+
+class _Terminated(BaseException):
+    """SIGTERM during `run`: raised by its handler, so the run stops as on Ctrl-C."""
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the workers are being stopped
+    raise _Terminated
+
+
+@contextlib.contextmanager
+def _sigterm_stops_the_run() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():  # signals reach only it
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _cell_state(run_dir: Any) -> str:
+    if run_dir.marked_complete:
+        return "damaged" if run_dir.damage() else "complete"
+    return "failed" if run_dir.failed else "todo"
 
 
 def _select(cells: list, methods: str | None, seeds: str | None) -> list:
@@ -256,39 +311,67 @@ def _backend(args: argparse.Namespace) -> Any:
 def _cmd_run(args: argparse.Namespace) -> int:
     from forgetting_bench.experiment.executor import run_cells
     from forgetting_bench.experiment.matrix import load_matrix
-    from forgetting_bench.experiment.rundir import RunDirectory, command_line, record_matrix
+    from forgetting_bench.experiment.rundir import (
+        RunDirectory,
+        command_line,
+        record_matrix,
+        recorded_matrices,
+    )
 
     matrix, preset = load_matrix(args.matrix)
-    cells = _select(matrix.cells(preset), args.methods, args.seeds)
+    everything = matrix.cells(preset)
+    cells = _select(everything, args.methods, args.seeds)
     _check_out_dir(args.out)
+    label = f"{matrix.name}:{preset}"
+    held = recorded_matrices(args.out, {c.run_id for c in everything})
+    if held and label not in held and not args.add:
+        raise ConfigError(
+            f"results directory {str(args.out)!r} holds {', '.join(held)}, not {label}; "
+            f"add --add to run {label} into it as well, or give another --out"
+        )
     if args.dry_run:
         for cell in cells:
-            run_dir = RunDirectory(args.out, cell.run_id)
-            state = "complete" if run_dir.complete else "failed" if run_dir.failed else "todo"
-            print(f"{state:9s}{cell.run_id}")
-        print(f"{len(cells)} cells in {matrix.name}:{preset}", file=sys.stderr)
+            print(f"{_cell_state(RunDirectory(args.out, cell.run_id)):9s}{cell.run_id}")
+        print(f"{len(cells)} cells in {label}", file=sys.stderr)
         return 0
     backend = _backend(args)  # before writing anything: it may refuse (no Ray, no Slurm)
-    args.out.mkdir(parents=True, exist_ok=True)
-    record_matrix(
-        args.out, args.matrix, preset, [{**c.to_dict(), "run_id": c.run_id} for c in cells]
-    )
     try:
-        outcome = run_cells(
-            cells,
+        args.out.mkdir(parents=True, exist_ok=True)
+        record_matrix(
             args.out,
-            command_line(),
-            args.workers,
-            args.threads_per_worker,
-            progress=not args.no_progress,
-            backend=backend,
+            args.matrix,
+            preset,
+            [{**c.to_dict(), "run_id": c.run_id} for c in cells],
+            name=matrix.name,
         )
-    except KeyboardInterrupt:
+    except OSError as error:
+        raise RunDirectoryError(
+            f"cannot write the results directory {str(args.out)!r}: {_os_error(error)}"
+        ) from None
+    for cell in cells:
+        damage = RunDirectory(args.out, cell.run_id).damage()
+        if damage:
+            print(
+                f"{PROG}: cell {cell.run_id} is damaged ({'; '.join(damage)}); redoing it",
+                file=sys.stderr,
+            )
+    try:
+        with _sigterm_stops_the_run():
+            outcome = run_cells(
+                cells,
+                args.out,
+                command_line(),
+                args.workers,
+                args.threads_per_worker,
+                progress=not args.no_progress,
+                backend=backend,
+            )
+    except (KeyboardInterrupt, _Terminated) as stop:
         print(
             f"{PROG}: interrupted; complete cells are kept, rerun the command to resume",
             file=sys.stderr,
         )
-        return 130
+        return 143 if isinstance(stop, _Terminated) else 130
     print(
         f"{matrix.name}:{preset}: {len(outcome.ran)} ran, {len(outcome.skipped)} already complete, "
         f"{len(outcome.failed)} failed -> {args.out}"
@@ -301,6 +384,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from forgetting_bench.report.build import build_report
 
+    _check_out_dir(args.out if args.out is not None else args.results / "report")
     page = build_report(args.results, args.out)
     print(page)
     return 0
@@ -371,6 +455,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return COMMANDS[args.command](args)
     except ForgettingBenchError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:  # last resort: a path that cannot be read or written
+        print(f"{PROG}: error: {_os_error(error)}", file=sys.stderr)
         return 2
 
 

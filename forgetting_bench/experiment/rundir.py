@@ -19,11 +19,12 @@
 
 Every file is written to a temporary name and renamed into place, so a file is either absent or
 whole; a cell counts as complete only when ``COMPLETE`` exists and every file it lists has its
-recorded size and checksum (a cell marked complete whose files do not match is *damaged*). An
-incomplete cell is cleared and redone, unless it holds ``checkpoints/`` and the same cell's
-``config.json``: then the method resumes from its checkpoint (``run.json`` lists each
-``resumed`` attempt). ``RESULTS/matrix.json`` lists every cell ever asked of the results
-directory, so a report can say which are missing.
+recorded size and checksum (a cell marked complete whose files do not match is *damaged*, and is
+cleared and redone). An incomplete cell is cleared and redone, unless it holds ``checkpoints/``
+and the same cell's ``config.json``: then the method resumes from its checkpoint (``run.json``
+lists each ``resumed`` attempt). ``RESULTS/matrix.json`` lists every cell ever asked of the
+results directory, so a report can say which are missing, and every ``NAME:PRESET`` run into it
+(``matrices``), so that a run of another matrix is not mixed in unasked.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import platform
 import shutil
 import subprocess
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -168,9 +169,11 @@ class RunDirectory:
 
     def start(self, cell: Mapping[str, Any], command: list[str]) -> None:
         """Record the cell and the command. What an earlier, incomplete attempt left is cleared,
-        unless it left a checkpoint of the same cell to resume from."""
+        unless it left a checkpoint of the same cell to resume from; so is a damaged cell (marked
+        complete, files not matching)."""
         record = json.loads(to_json({**cell, "run_id": self.run_id}))
-        if (self.path / CHECKPOINTS).is_dir() and self._same_cell(record):
+        resumable = (self.path / CHECKPOINTS).is_dir() and not self.marked_complete
+        if resumable and self._same_cell(record):
             (self.path / ERROR).unlink(missing_ok=True)
             run = self._json(RUN)
             run.setdefault("resumed", []).append({"command": command, "at": now()})
@@ -260,22 +263,64 @@ class RunDirectory:
             raise RunDirectoryError(f"cannot read {self.path / name}: {error}") from None
 
 
-def record_matrix(results: Path, source: str, preset: str, cells: list[Mapping[str, Any]]) -> None:
-    """Merge ``cells`` (dicts with ``run_id``) into ``RESULTS/matrix.json``."""
+def _read_matrix_record(results: Path) -> dict[str, Any] | None:
     path = Path(results) / MATRIX
-    known: dict[str, Any] = {}
-    if path.is_file():
-        try:
-            known = {c["run_id"]: c for c in json.loads(path.read_text(encoding="utf-8"))["cells"]}
-        except (OSError, ValueError, KeyError, TypeError) as error:
-            raise RunDirectoryError(
-                f"corrupt {path}: {error}; move it away to start afresh"
-            ) from None
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(record, dict) or not all("run_id" in c for c in record["cells"]):
+            raise ValueError("not a matrix record")
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise RunDirectoryError(f"corrupt {path}: {error}; move it away to start afresh") from None
+    return record
+
+
+def matrix_label(source: str, preset: str) -> str:
+    """``NAME:PRESET`` of the matrix given as ``source`` (a shipped name or a path, optionally
+    with ``:PRESET``) and run with ``preset``."""
+    target = source.rpartition(":")[0] if ":" in source else source
+    return f"{Path(target).stem}:{preset}"
+
+
+def recorded_matrices(results: Path, run_ids: Collection[str]) -> list[str]:
+    """What ``results`` already holds: the ``NAME:PRESET`` of every matrix run into it, as
+    ``matrix.json`` records them. A directory whose ``matrix.json`` predates that record, or that
+    has none, is described by its cells instead: ``"N cells"`` for those of them not among
+    ``run_ids`` (the cells of the matrix about to run), if any."""
+    record = _read_matrix_record(results)
+    if record is not None and isinstance(record.get("matrices"), list):
+        return [str(label) for label in record["matrices"]]
+    known = {c["run_id"] for c in record["cells"]} if record is not None else set()
+    cells = Path(results) / CELLS
+    if cells.is_dir():
+        known |= {p.name for p in cells.iterdir() if p.is_dir()}
+    others = known - set(run_ids)
+    return [f"{len(others)} cells of another matrix"] if others else []
+
+
+def record_matrix(
+    results: Path,
+    source: str,
+    preset: str,
+    cells: list[Mapping[str, Any]],
+    name: str | None = None,
+) -> None:
+    """Merge ``cells`` (dicts with ``run_id``) into ``RESULTS/matrix.json``, and ``NAME:PRESET``
+    into its ``matrices`` (``name`` is the matrix's; default: taken from ``source``)."""
+    record = _read_matrix_record(results) or {}
+    known = {c["run_id"]: c for c in record.get("cells", [])}
     known.update({c["run_id"]: dict(c) for c in cells})
+    label = f"{name}:{preset}" if name is not None else matrix_label(source, preset)
+    earlier = record.get("matrices")
+    if earlier is None and "last_source" in record:  # written before ``matrices`` was kept
+        earlier = [matrix_label(record["last_source"], record["last_preset"])]
+    matrices = [m for m in earlier or [] if m != label] + [label]
     atomic_write_json(
-        path,
+        Path(results) / MATRIX,
         {
             "updated_at": now(),
+            "matrices": matrices,
             "last_source": source,
             "last_preset": preset,
             "cells": list(known.values()),
