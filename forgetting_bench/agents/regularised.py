@@ -160,20 +160,21 @@ class RegularisedAlgorithm(BaseAlgorithm):
         """
         raw = _read(cls.__name__, path)
         try:
-            sb3_zip, state = _split_state(raw)
+            sb3_zip, member = _split_state(raw)
             model = super().load(
                 io.BytesIO(sb3_zip), env, device, custom_objects, print_system_info, force_reset,
                 **kwargs,
             )  # fmt: skip
-            if state is not None:
-                state = torch.load(io.BytesIO(state), map_location=model.device, weights_only=True)
+            state = None
+            if member is not None:
+                state = torch.load(io.BytesIO(member), map_location=model.device, weights_only=True)
+            model._restore_regularisers(list(regularisers), state, strict)
         except CheckpointError:
             raise
         except (zipfile.BadZipFile, EOFError, KeyError, RuntimeError, ValueError) as error:
             raise CheckpointError(
                 f"cannot load {cls.__name__} from {_name(path)}: {type(error).__name__}: {error}"
             ) from None
-        model._restore_regularisers(list(regularisers), state, strict)
         return model
 
     def _restore_regularisers(
@@ -235,7 +236,7 @@ def _split_state(raw: bytes) -> tuple[bytes, bytes | None]:
     with zipfile.ZipFile(io.BytesIO(raw)) as archive:
         names = archive.namelist()
         if "data" not in names:
-            raise CheckpointError("a zip, but not a saved SB3 agent (it has no 'data' member)")
+            raise ValueError("a zip, but not a saved SB3 agent (it has no 'data' member)")
         if STATE_MEMBER in names:
             return raw, archive.read(STATE_MEMBER)
         if LEGACY_STATE_MEMBER not in names:

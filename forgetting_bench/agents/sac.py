@@ -81,9 +81,10 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
             log_prob = log_prob.reshape(-1, 1)
 
             ent_coef_loss = None
-            if replaces_entropy:  # [fb] VPT-style KL: no soft terms (alpha 0), alpha not learned
+            # [fb] VPT-style KL: no soft terms (alpha 0) and alpha not learned; elif: upstream's if
+            if replaces_entropy:  # [fb]
                 ent_coef = th.zeros((), device=self.device)  # [fb]
-            elif self.ent_coef_optimizer is not None and self.log_ent_coef is not None:  # [fb] if
+            elif self.ent_coef_optimizer is not None and self.log_ent_coef is not None:  # [fb]
                 # Important: detach the variable from the graph
                 # so we don't change it with other losses
                 # see https://github.com/rail-berkeley/softlearning/issues/60
