@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -151,7 +152,8 @@ FPC_MATRICES = {  # FPC's Meta-World experiments (SPEC §4): matrix -> what it s
 @pytest.mark.parametrize("name", sorted(FPC_MATRICES))
 def test_the_fpc_matrices_have_smoke_quick_and_paper_presets(name: str) -> None:
     matrix, default = load_matrix(name)
-    assert default == "paper" and {"smoke", "quick", "paper"} <= set(matrix.presets)
+    # A bare `run NAME` must not start FPC's scale (120 cells x 2M steps for main).
+    assert default == "quick" and {"smoke", "quick", "paper"} <= set(matrix.presets)
     key, swept = FPC_MATRICES[name]
     paper = matrix.cells("paper")
     values = {c.method if key == "method" else getattr(c.config, key) for c in paper}
@@ -161,3 +163,14 @@ def test_the_fpc_matrices_have_smoke_quick_and_paper_presets(name: str) -> None:
     assert any(c.method == "scratch" for c in paper)  # the forward-transfer baseline
     assert {c.seed for c in matrix.cells("quick")} == {0, 1, 2}
     assert all(c.config.steps <= 1_000 for c in matrix.cells("smoke"))
+
+
+DURATION = re.compile(r"about (\d+) (?:seconds|minutes?) on 2 cores")
+
+
+def test_preset_durations_are_worded_alike() -> None:
+    """A duration is "about N minutes on 2 cores" (seconds for the toy smoke test) or absent."""
+    for name in shipped_matrices():
+        for preset in load_matrix(name)[0].presets.values():
+            text = DURATION.sub("", preset.description)
+            assert not re.search(r"minute|hour|\bsecond", text), (name, preset.description)
