@@ -82,12 +82,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("list", help="list sequences, testbeds and methods, and matrix presets")
+    def command(name: str, summary: str) -> argparse.ArgumentParser:
+        """A subcommand whose summary is also its own --help's description."""
+        return sub.add_parser(name, help=summary, description=summary[0].upper() + summary[1:])
+
+    p = command("list", "list sequences, testbeds and methods, and matrix presets")
     p.add_argument(
         "what", nargs="?", default="all", choices=["all", "sequences", "methods", "presets"]
     )
 
-    p = sub.add_parser("run", help="run an experiment matrix (resumable)")
+    p = command("run", "run an experiment matrix (resumable)")
     p.add_argument(
         "matrix",
         metavar="MATRIX_FILE_OR_PRESET",
@@ -147,17 +151,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    p = sub.add_parser(
-        "report", help="write a Markdown report (tables, figures) of a results directory"
-    )
+    p = command("report", "write a Markdown report (tables, figures) of a results directory")
     p.add_argument("results", type=Path, help="a results directory written by `run`")
     p.add_argument(
         "--out", type=Path, default=None, help="report directory (default: RESULTS/report)"
     )
 
-    p = sub.add_parser(
+    p = command(
         "check",
-        help="check a RoboticSequence: gymnasium's env checker and scripted-expert episodes",
+        "check a RoboticSequence (FPC §3.1, Algorithm 2): gymnasium's env checker and "
+        "scripted-expert episodes",
     )
     p.add_argument(
         "sequence", help="a shipped sequence name (see `list sequences`) or a .toml file"
@@ -166,15 +169,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
 
-    p = sub.add_parser(
-        "mdp", help="fine-tune the two-state MDP by gradient ascent (FPC Fig. 2, App. A)"
-    )
+    p = command("mdp", "fine-tune the two-state MDP by gradient ascent (FPC Fig. 2, App. A)")
     _add_config_options(p, MDPConfig)
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
-    p = sub.add_parser(
+    p = command(
         "apple",
-        help="pre-train and fine-tune on AppleRetrieval with REINFORCE (FPC App. A.1, Algorithm 1)",
+        "pre-train and fine-tune on AppleRetrieval with REINFORCE (FPC App. A.1, Algorithm 1)",
     )
     _add_config_options(p, AppleConfig)
     p.add_argument(

@@ -32,12 +32,24 @@ def test_version_and_help(capsys: pytest.CaptureFixture[str]) -> None:
     assert code == 0 and "--pretrain-episodes" in out and "istance" in out
 
 
+def test_help_cites_the_papers_sections(capsys: pytest.CaptureFixture[str]) -> None:
+    outputs = [run(capsys, *argv)[1] for argv in (["--help"], ["mdp", "--help"],
+               ["apple", "--help"], ["run", "--help"], ["list"])]  # fmt: skip
+    assert not any("SPEC" in out for out in outputs)  # a document that does not ship
+    top, mdp, apple, run_help, _ = (" ".join(out.split()) for out in outputs)
+    assert "FPC Fig. 2, App. A" in top and "FPC Fig. 2, App. A" in mdp
+    assert "FPC App. A.1, Algorithm 1" in apple
+    assert "--add" in run_help and "default preset" in run_help
+
+
 def test_list_shows_sequences_methods_and_presets(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = run(capsys, "list")
     assert code == 0
     assert "main" in out and "peg-unplug-side-v3" in out
     assert "apple" in out and "finetune" in out and "scratch" in out
     assert "toy:full" in out and "toy:smoke" in out
+    presets = {line.split()[0]: line for line in out.splitlines() if line.startswith("    main:")}
+    assert "(default)" in presets["main:quick"] and "(default)" not in presets["main:paper"]
 
 
 def test_mdp_json_holds_the_final_theta_and_value(capsys: pytest.CaptureFixture[str]) -> None:
@@ -103,6 +115,8 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
         (["run", "toy", "--out", "{out}", "--seeds", "20"], "unknown seed '20' in this matrix"),
         (["run", "toy", "--out", "{out}", "--executor", "dask"], "invalid choice: 'dask'"),
         (["run", "toy", "--out", "{file}"], "exists and is not a directory"),
+        (["run", "toy", "--out", "{file}/sub"], "is below"),
+        (["report", "{out}", "--out", "{file}"], "exists and is not a directory"),
         (["apple", "--M", "-3"], "M"),
         (["apple", "--finetune-episodes", "-1"], "finetune_episodes"),
         (["apple", "--seeds", "-2"], "must be >= 1, got -2"),
