@@ -1,11 +1,12 @@
 """Run matrix cells in parallel, resumably and failure-isolated, on a :class:`Backend`: local
 worker processes here, Ray or Slurm in :mod:`forgetting_bench.experiment.scale`.
 
-A cell whose run directory is complete is skipped; an incomplete one (killed, crashed) is redone,
-from its checkpoint if it left one. An exception in one cell is written to its ``error.txt`` and
-reported; the other cells go on. Every backend runs :func:`execute_cell` in its workers, which
-write the run directories themselves: on a cluster, the results directory must be on a file
-system the workers and the driver share.
+A cell whose run directory is complete (marked so, and every file it vouches for whole) is
+skipped; an incomplete one (killed, crashed) is redone, from its checkpoint if it left one, and a
+damaged one (marked complete, a file torn or altered since) is cleared and redone. An exception
+in one cell is written to its ``error.txt`` and reported; the other cells go on. Every backend
+runs :func:`execute_cell` in its workers, which write the run directories themselves: on a
+cluster, the results directory must be on a file system the workers and the driver share.
 """
 
 from __future__ import annotations
@@ -195,8 +196,8 @@ def run_cells(
     """Run every incomplete cell of ``cells``, at most ``workers`` at a time, on ``backend``
     (default: :class:`LocalBackend` with ``workers`` processes).
 
-    Raises KeyboardInterrupt after stopping the workers if interrupted; what was complete
-    stays complete and a rerun resumes.
+    An exception in the driver (KeyboardInterrupt, the CLI's SIGTERM) stops the workers and
+    is raised again; what was complete stays complete and a rerun resumes.
     """
     todo = [cell for cell in cells if not RunDirectory(results, cell.run_id).complete]
     outcome = MatrixOutcome(skipped=[c.run_id for c in cells if c not in todo])
