@@ -1,7 +1,8 @@
 """BC pre-training from the scripted experts: per-stage success on a sequence's pre-trained stages.
 
 Collects ``--episodes`` noisy-expert episodes of the pre-trained stages (clean labels), clones
-them into the CW multi-head actor, and evaluates each stage on its own (deterministic policy).
+them into the CW multi-head actor, and evaluates each stage on its own (deterministic policy),
+with the seeds ``forgetting_bench.agents.pretrained`` derives for the same config.
 
     python analysis/bc_pretraining.py [--sequence main] [--episodes 100] [--eval-episodes 20]
 """
@@ -15,6 +16,7 @@ import torch
 from stable_baselines3 import SAC
 
 from forgetting_bench.agents.networks import CWSACPolicy
+from forgetting_bench.agents.pretrained import PretrainConfig
 from forgetting_bench.agents.pretraining import (
     behavioural_cloning,
     collect_expert_data,
@@ -32,17 +34,26 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    config = PretrainConfig(
+        sequence=args.sequence, expert_episodes=args.episodes, expert_noise=args.noise,
+        eval_episodes=args.eval_episodes, seed=args.seed,
+    )  # fmt: skip
     env = make_robotic_sequence(args.sequence, stages="pretrained")
     start = time.perf_counter()
-    data = collect_expert_data(env, args.episodes, args.noise, args.seed)
+    data = collect_expert_data(
+        env,
+        config.seeds("pretrain/expert-episodes", args.episodes),
+        args.noise,
+        noise_seed=config.seeds("pretrain/expert-noise", 1)[0],
+    )
     collected = time.perf_counter()
     model = SAC(
         CWSACPolicy, env, seed=args.seed, device="cpu",
         policy_kwargs=dict(one_hot_start=env.one_hot_slice.start, n_heads=env.one_hot_size),
     )  # fmt: skip
-    losses = behavioural_cloning(model.actor, data, seed=args.seed)
+    losses = behavioural_cloning(model.actor, data, seed=config.seeds("pretrain/bc-batches", 1)[0])
     cloned = time.perf_counter()
-    rates = stage_success(model.actor, env, args.eval_episodes, seed=10_000 + args.seed)
+    rates = stage_success(model.actor, env, config.seeds("pretrain/evaluation", args.eval_episodes))
     done = time.perf_counter()
     print(
         f"{args.sequence}: {len(data)} transitions from {args.episodes} episodes "
