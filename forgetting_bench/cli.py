@@ -15,10 +15,13 @@ import threading
 import typing
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from forgetting_bench import __version__
 from forgetting_bench.errors import ConfigError, ForgettingBenchError, RunDirectoryError
+
+if TYPE_CHECKING:
+    from forgetting_bench.experiment.rundir import RunDirectory
 
 PROG = "forgetting-bench"
 
@@ -265,7 +268,8 @@ def _sigterm_stops_the_run() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _cell_state(run_dir: Any) -> str:
+def _cell_state(run_dir: RunDirectory) -> str:
+    """What ``run --dry-run`` lists: complete, damaged (to be redone), failed or todo."""
     if run_dir.marked_complete:
         return "damaged" if run_dir.damage() else "complete"
     return "failed" if run_dir.failed else "todo"

@@ -296,7 +296,9 @@ def recorded_matrices(results: Path, run_ids: Collection[str]) -> list[str]:
     if cells.is_dir():
         known |= {p.name for p in cells.iterdir() if p.is_dir()}
     others = known - set(run_ids)
-    return [f"{len(others)} cells of another matrix"] if others else []
+    if not others:
+        return []
+    return [f"{len(others)} cell{'s' if len(others) > 1 else ''} of another matrix"]
 
 
 def record_matrix(
