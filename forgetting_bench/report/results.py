@@ -77,18 +77,6 @@ class _Cell:
     metrics: pd.DataFrame
 
 
-# Columns that older versions wrote under other meanings, by testbed: (old names -> new names,
-# what the report says about it). Until the rename, robotic `success` was "every stage solved"
-# and `score` the fraction of stages solved (FPC's whole-sequence success).
-_RENAMED = {
-    "robotic": (
-        {"success": "all_solved", "score": "success"},
-        "written before `success` meant the fraction of stages solved: their `score` is read as "
-        "`success` and their `success` as `all_solved`",
-    ),
-}
-
-
 def load_results(root: Path) -> Results:
     """Scan ``root/cells``; cells without a completion marker are listed, not read."""
     root = Path(root)
@@ -98,7 +86,7 @@ def load_results(root: Path) -> Results:
             "give the --out directory of `forgetting-bench run`"
         )
     results = Results(root, pd.DataFrame())
-    rows, systems, renamed, fallback = [], {}, [], Counter()
+    rows, systems, fallback = [], {}, Counter()
     for path in sorted((root / CELLS).iterdir()):
         if not path.is_dir():
             continue
@@ -115,17 +103,12 @@ def load_results(root: Path) -> Results:
         except BrokenCellError as error:
             results.broken[path.name] = str(error)
             continue
-        metrics = cell.metrics
-        old = _RENAMED.get(cell.config["testbed"], ({}, ""))[0]
-        if old and set(old) <= set(metrics) and not (set(old.values()) - set(old)) & set(metrics):
-            metrics = metrics.rename(columns=old)
-            renamed.append(path.name)
         if sequence is not None:
             results.sequences[path.name] = sequence
             if not recorded:
                 fallback[(sequence.name, sequence.version)] += 1
         results.configs[path.name] = cell.config
-        results.tables[path.name] = metrics
+        results.tables[path.name] = cell.metrics
         systems[path.name] = cell.system
         rows.append({
             "run_id": path.name,
@@ -137,12 +120,6 @@ def load_results(root: Path) -> Results:
                if not isinstance(v, dict | list)},
         })  # fmt: skip
     results.runs = pd.DataFrame(rows)
-    if renamed:
-        testbeds = sorted({results.configs[r]["testbed"] for r in renamed})
-        results.notes.append(
-            f"{len(renamed)} {'/'.join(testbeds)} cells were "
-            + "; ".join(_RENAMED[t][1] for t in testbeds)
-        )
     for (name, version), count in sorted(fallback.items()):
         results.notes.append(
             f"{count} cells ran sequence `{name}` without recording it (written before cells "

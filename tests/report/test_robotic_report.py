@@ -76,18 +76,6 @@ def test_whole_sequence_transfer_is_on_the_fraction_of_stages_solved_with_all_so
     assert panels["whole sequence: stages solved / N (FPC)"]["mean"].max() == pytest.approx(0.8)
 
 
-def test_cells_written_before_the_rename_read_score_as_success(tmp_path: Path) -> None:
-    for method in ("scratch", "finetune"):
-        old = robotic_metrics(LEVEL[method]).drop(columns=["all_solved", "success"])
-        old = old.assign(success=old["stage0"] / 2, score=old["stage0"])  # the old meanings
-        _write(tmp_path, f"old-{method}", robotic_config(method, 0), 0, metrics=old)
-    page = build_report(tmp_path).read_text()
-    table = _table(tmp_path, "robotic_forward_transfer").set_index("setting")
-    assert table.loc["main · stages solved / N (FPC)", "finetune"] == "0.25"
-    assert table.loc["main · all stages solved", "finetune"] == "0.11"
-    assert "their `score` is read as `success`" in page
-
-
 # Item 5: every setting is paired with its scratch reference explicitly.
 
 
