@@ -77,12 +77,6 @@ def test_one_failing_cell_does_not_stop_the_others(tiny_matrix: Path, tmp_path: 
 
 # Cells of about a second each: 16 of them leave the interrupt time to land mid-matrix even on a
 # loaded machine (with 8, one run under load had finished them all before its Ctrl-C).
-KILL_MATRIX = """
-[[experiment]]
-testbed = "apple"
-seeds = 16
-params = { pretrain_episodes = 200, finetune_episodes = 400, eval_every = 100, M = 10 }
-"""
 
 
 def _start(matrix: Path, out: Path) -> subprocess.Popen:
@@ -116,9 +110,10 @@ def _wait_for_some(out: Path, proc: subprocess.Popen, count: int = 1) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("how", ["SIGKILL", "SIGINT"])
-def test_a_killed_matrix_resumes_and_matches_an_uninterrupted_run(tmp_path: Path, how: str) -> None:
-    matrix = tmp_path / "kill.toml"
-    matrix.write_text(KILL_MATRIX)
+def test_a_killed_matrix_resumes_and_matches_an_uninterrupted_run(
+    interruptible_matrix: Path, tmp_path: Path, how: str
+) -> None:
+    matrix = interruptible_matrix
     cells = _cells(matrix)
     reference = tmp_path / "reference"
     assert run_cells(cells, reference, ["test"], progress=False).failed == {}
@@ -133,8 +128,8 @@ def test_a_killed_matrix_resumes_and_matches_an_uninterrupted_run(tmp_path: Path
         proc.wait()
     else:
         proc.send_signal(signal.SIGINT)  # Ctrl-C reaches the driver
-        _, stderr = proc.communicate(timeout=60)
-        assert proc.returncode == 130 and "rerun the command to resume" in stderr
+        stdout, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == 130 and "rerun the command to resume" in stderr, (stdout, stderr)
     done = _completed(out)
     assert 0 < len(done) < len(cells)
     for run_id in done:  # complete means whole
@@ -165,9 +160,8 @@ def test_a_cell_held_by_another_process_is_not_run_twice(tiny_matrix: Path, tmp_
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="parent-death signal is Linux's")
-def test_workers_die_with_a_killed_driver(tmp_path: Path) -> None:
-    matrix = tmp_path / "kill.toml"
-    matrix.write_text(KILL_MATRIX)
+def test_workers_die_with_a_killed_driver(interruptible_matrix: Path, tmp_path: Path) -> None:
+    matrix = interruptible_matrix
     out = tmp_path / "out"
     proc = _start(matrix, out)
     _wait_for_some(out, proc)

@@ -240,20 +240,12 @@ def test_an_output_path_that_cannot_be_written_is_one_line_and_exit_2(
     assert _tree(tmp_path) == before
 
 
-# Cells of about a second each, so that the signal lands mid-matrix.
-LONGER = """
-[[experiment]]
-testbed = "apple"
-seeds = 16
-params = { pretrain_episodes = 200, finetune_episodes = 400, eval_every = 100, M = 10 }
-"""
-
-
 @pytest.mark.skipif(sys.platform != "linux", reason="reads the driver's children from /proc")
 @pytest.mark.parametrize("to", ["driver", "process group"])
-def test_sigterm_stops_the_run_like_ctrl_c(tmp_path: Path, to: str) -> None:
-    matrix, out = tmp_path / "longer.toml", tmp_path / "out"
-    matrix.write_text(LONGER)
+def test_sigterm_stops_the_run_like_ctrl_c(
+    interruptible_matrix: Path, tmp_path: Path, to: str
+) -> None:
+    matrix, out = interruptible_matrix, tmp_path / "out"
     argv = [sys.executable, "-m", "forgetting_bench.cli", "run", str(matrix), "--out", str(out),
             "--workers", "2", "--no-progress"]  # fmt: skip
     proc = subprocess.Popen(
@@ -280,4 +272,4 @@ def test_sigterm_stops_the_run_like_ctrl_c(tmp_path: Path, to: str) -> None:
         time.sleep(0.1)
     assert not any(Path(f"/proc/{pid}").exists() for pid in workers)
     done = [p.parent.name for p in out.glob(f"{CELLS}/*/COMPLETE")]
-    assert 0 < len(done) < 16 and all(RunDirectory(out, run_id).complete for run_id in done)
+    assert 0 < len(done) < 8 and all(RunDirectory(out, run_id).complete for run_id in done)

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from forgetting_bench.agents.pretrained import pretrain
+from forgetting_bench.experiment import robotic
 from forgetting_bench.experiment.executor import run_cells
 from forgetting_bench.experiment.matrix import load_matrix, parse_matrix
 from forgetting_bench.experiment.robotic import (
@@ -196,13 +197,25 @@ def test_robotic_cells_record_the_resolved_sequence() -> None:
 
 
 @pytest.mark.slow
-def test_results_do_not_depend_on_the_callers_thread_count(cache: Path) -> None:
+def test_results_do_not_depend_on_the_callers_thread_count(
+    cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The cell's ``threads`` (part of its config) is what the run computes with, whatever the
+    worker was given (``--workers`` / ``--threads-per-worker``)."""
     config = RoboticConfig(**{**TINY, "steps": 150})
+    seen, evaluate = [], robotic._evaluate
+
+    def observed(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(robotic, "_evaluate", observed)
     runs = []
     for threads in (1, 2):
         torch.set_num_threads(threads)
         runs.append(run_robotic(config, seed=0, method="finetune").metrics)
         assert torch.get_num_threads() == threads  # restored
+    assert set(seen) == {config.threads}
     pd.testing.assert_frame_equal(*runs, check_exact=True)
 
 
