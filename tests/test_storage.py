@@ -1,0 +1,42 @@
+"""The storage layer: manifests catch a torn or altered file; a held lock is refused."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from forgetting_bench.provenance import code_fingerprint
+from forgetting_bench.storage import atomic_write_text, file_lock, manifest, verify
+
+
+def test_a_manifest_vouches_for_sizes_and_checksums(tmp_path: Path) -> None:
+    atomic_write_text(tmp_path / "a.txt", "hello\n")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "b.bin").write_bytes(b"\0" * 1000)
+    (tmp_path / "COMPLETE").write_text("{}")
+    files = manifest(tmp_path, exclude={"COMPLETE"})
+    assert set(files) == {"a.txt", "sub/b.bin"} and files["a.txt"]["bytes"] == 6
+    assert verify(tmp_path, files) == []
+    (tmp_path / "sub" / "b.bin").write_bytes(b"\0" * 999)  # torn
+    (tmp_path / "a.txt").write_text("HELLO\n")  # same size, other bytes
+    assert verify(tmp_path, files) == [
+        "a.txt: checksum differs",
+        "sub/b.bin: 999 bytes, 1000 expected",
+    ]
+    (tmp_path / "a.txt").unlink()
+    assert verify(tmp_path, files)[0] == "a.txt: missing"
+
+
+def test_a_held_lock_is_refused_without_blocking(tmp_path: Path) -> None:
+    lock = tmp_path / ".x.lock"
+    with file_lock(lock) as held:
+        assert held
+        with file_lock(lock, blocking=False) as second:  # another open file: another holder
+            assert not second
+    with file_lock(lock, blocking=False) as again:
+        assert again
+
+
+def test_the_code_fingerprint_depends_on_what_is_named() -> None:
+    whole, agents = code_fingerprint(), code_fingerprint("agents")
+    assert len(whole) == 16 and whole != agents
+    assert code_fingerprint("agents") == agents  # stable within a process
