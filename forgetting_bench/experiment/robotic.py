@@ -15,20 +15,20 @@ kl          kickstarting: KL(π_pre ‖ π_θ) on the online batch (λ 0.5)
 
 Every ``eval_every`` steps the run records, per evaluation point (``metrics.csv``), with the
 stochastic policy on ``eval_episodes`` episodes and the deterministic one on one more (the
-Continual World protocol FPC follows):
-the whole sequence's success as FPC defines it, the fraction of its stages solved (``success``;
-FPC Algorithm 2 returns the number of solved environments, Fig. 3 plots "how many tasks it can
-solve on average"), the fraction of episodes that solve every stage (``all_solved``), each stage's
-success evaluated on its own (``stage<k>``), the same of the deterministic episode (``*_det``),
-and the probes on the pre-training states: ``expert_loglik`` (mean log π_θ of the scripted
-expert's actions), ``prior_loglik`` (of π_pre's own actions: the scripted experts' actions often
-sit at ±1, where a tanh-Gaussian has almost no density, so ``expert_loglik`` is dominated by a
-few saturated actions), ``kl_prior`` (KL(π_pre ‖ π_θ)) and linear CKA against the pre-trained
-networks (FPC App. B, "activations after each layer"): ``cka/actor.layer<j>`` and
-``cka/critic.qf<i>.layer<j>`` of every trunk layer's post-activation output on all probe states,
-and ``cka/actor.head<k>``, ``cka/critic.qf<i>.head<k>`` of stage k's own head on stage k's probe
-states (a head never used on a state does not enter its figure). ``arrays.npz`` keeps the probe
-states and each one's log-likelihoods at every evaluation point (for FPC Fig. 4's PCA).
+Continual World protocol FPC follows): the whole sequence's success as FPC defines it, the
+fraction of its stages solved (``success``; FPC Algorithm 2 returns the number of solved
+environments, Fig. 3 plots "how many tasks it can solve on average"), the fraction of episodes
+that solve every stage (``all_solved``), each stage's success evaluated on its own
+(``stage<k>``), the same of the deterministic episode (``*_det``), and the probes on the
+pre-training states: ``expert_loglik`` (mean log π_θ of the scripted expert's actions),
+``prior_loglik`` (of π_pre's own actions: the scripted experts' actions often sit at ±1, where
+a tanh-Gaussian has almost no density, so ``expert_loglik`` is dominated by a few saturated
+actions), ``kl_prior`` (KL(π_pre ‖ π_θ)) and linear CKA against the pre-trained networks (FPC
+App. B, "activations after each layer"): ``cka/actor.layer<j>`` and ``cka/critic.qf<i>.layer<j>``
+of every trunk layer's post-activation output on all probe states, and ``cka/actor.head<k>``,
+``cka/critic.qf<i>.head<k>`` of stage k's own head on stage k's probe states (a head never used
+on a state does not enter its figure). ``arrays.npz`` keeps the probe states and each one's
+log-likelihoods at every evaluation point (for FPC Fig. 4's PCA).
 
 Seeds: everything random derives from the run's seed
 (:func:`~forgetting_bench.seeding.derive_seed`). The evaluation is one fixed set of layouts per
