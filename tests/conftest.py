@@ -33,19 +33,18 @@ grid.c = [0.3, 3.0]
 """
 
 
-# Cells of about a second each, so that a signal sent when the first cell completes lands
-# mid-matrix (at a tenth of that, a loaded CI machine once missed the window).
+# 16 short cells: a signal sent when the first completes lands mid-matrix.
 INTERRUPTIBLE_MATRIX = """
 [[experiment]]
 testbed = "apple"
-seeds = 8
-params = { pretrain_episodes = 200, finetune_episodes = 6_000, eval_every = 500, M = 10 }
+seeds = 16
+params = { pretrain_episodes = 200, finetune_episodes = 400, eval_every = 100, M = 10 }
 """
 
 
 @pytest.fixture
 def interruptible_matrix(tmp_path: Path) -> Path:
-    """A matrix of 8 one-second cells, to interrupt mid-way."""
+    """A matrix of 16 short cells, to interrupt mid-way."""
     path = tmp_path / "interruptible.toml"
     path.write_text(INTERRUPTIBLE_MATRIX)
     return path

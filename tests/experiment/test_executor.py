@@ -97,7 +97,14 @@ def _start(matrix: Path, out: Path) -> subprocess.Popen:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_ctrl_c_as_in_a_terminal,
     )
+
+
+def _ctrl_c_as_in_a_terminal() -> None:
+    """SIGINT's default disposition for the driver: a shell that starts a job in the background
+    (``.ci/run &``) makes it ignore SIGINT, and Python keeps an inherited SIG_IGN."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _wait_for_some(out: Path, proc: subprocess.Popen, count: int = 1) -> None:

@@ -272,4 +272,4 @@ def test_sigterm_stops_the_run_like_ctrl_c(
         time.sleep(0.1)
     assert not any(Path(f"/proc/{pid}").exists() for pid in workers)
     done = [p.parent.name for p in out.glob(f"{CELLS}/*/COMPLETE")]
-    assert 0 < len(done) < 8 and all(RunDirectory(out, run_id).complete for run_id in done)
+    assert 0 < len(done) < 16 and all(RunDirectory(out, run_id).complete for run_id in done)
