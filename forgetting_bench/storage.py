@@ -6,7 +6,8 @@ the pre-trained artefact cache are built on it.
 - :func:`atomic_write_text` (``_json``, ``_arrays``): write to a temporary name beside the target,
   fsync, rename into place: a reader sees the old file or the whole new one.
 - :func:`manifest` and :func:`verify`: the size and SHA-256 of every file of a directory, so a
-  completion marker can vouch for exactly those bytes and a torn or altered file is detected.
+  completion marker can vouch for exactly those bytes and a torn or altered file is detected;
+  :func:`seal` writes such a marker (``COMPLETE``), :func:`damage` checks a directory against it.
 - :func:`file_lock`: an ``flock`` held while a ``with`` block runs (one process at a time).
 """
 
@@ -87,12 +88,17 @@ Manifest = dict[str, dict[str, Any]]
 """``{relative path: {"bytes": int, "sha256": str}}`` of the files of a directory."""
 
 
-def manifest(directory: Path, exclude: Collection[str] = ()) -> Manifest:
+def manifest(
+    directory: Path, exclude: Collection[str] = (), names: Collection[str] | None = None
+) -> Manifest:
     """The size and SHA-256 of every file under ``directory`` (recursively, by POSIX path
     relative to it), except the relative paths in ``exclude`` (e.g. the marker that will hold
-    the manifest)."""
+    the manifest); with ``names``, of those files only."""
     directory = Path(directory)
-    files = sorted(p for p in directory.rglob("*") if p.is_file())
+    if names is None:
+        files = sorted(p for p in directory.rglob("*") if p.is_file())
+    else:
+        files = sorted(directory / name for name in names)
     entries: Manifest = {}
     for path in files:
         name = path.relative_to(directory).as_posix()
@@ -119,6 +125,37 @@ def verify(directory: Path, expected: Mapping[str, Mapping[str, Any]]) -> list[s
         elif sha256_file(path) != entry.get("sha256"):
             problems.append(f"{name}: checksum differs")
     return problems
+
+
+MARKER = "COMPLETE"
+"""The completion marker :func:`seal` writes: ``{"files": manifest, ...}``, written last."""
+
+
+def seal(directory: Path, names: Collection[str] | None = None, **fields: Any) -> None:
+    """Mark ``directory`` complete: write its ``COMPLETE`` (atomically, last) holding the
+    :func:`manifest` of its files (or of ``names``) under ``files``, beside ``fields``."""
+    files = manifest(directory, exclude={MARKER}, names=names)
+    atomic_write_json(Path(directory) / MARKER, {**fields, "files": files})
+
+
+def damage(directory: Path, required: Collection[str] = ()) -> list[str]:
+    """What is wrong with ``directory`` against the manifest in its ``COMPLETE``: why the marker
+    is missing or unreadable, a ``required`` file it does not list, or (:func:`verify`) each
+    listed file that is missing, resized or altered. Empty for a whole directory."""
+    path = Path(directory) / MARKER
+    try:
+        marker = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return [f"{MARKER}: missing"]
+    except (OSError, ValueError) as error:
+        return [f"{MARKER}: unreadable ({error})"]
+    files = marker.get("files") if isinstance(marker, dict) else None
+    if not isinstance(files, dict) or not files:
+        return [f"{MARKER} lists no files (written by an older version, or not sealed)"]
+    unlisted = sorted(set(required) - set(files))
+    if unlisted:
+        return [f"{MARKER} does not list {', '.join(unlisted)}"]
+    return verify(directory, files)
 
 
 @contextlib.contextmanager

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from forgetting_bench.provenance import code_fingerprint
-from forgetting_bench.storage import atomic_write_text, file_lock, manifest, verify
+from forgetting_bench.storage import atomic_write_text, damage, file_lock, manifest, seal, verify
 
 
 def test_a_manifest_vouches_for_sizes_and_checksums(tmp_path: Path) -> None:
@@ -24,6 +24,19 @@ def test_a_manifest_vouches_for_sizes_and_checksums(tmp_path: Path) -> None:
     ]
     (tmp_path / "a.txt").unlink()
     assert verify(tmp_path, files)[0] == "a.txt: missing"
+
+
+def test_a_sealed_directory_is_whole_until_a_file_changes(tmp_path: Path) -> None:
+    assert damage(tmp_path) == ["COMPLETE: missing"]
+    (tmp_path / "a.txt").write_text("a")
+    (tmp_path / "log.txt").write_text("not vouched for")
+    seal(tmp_path, ["a.txt"], finished_at="now")
+    assert damage(tmp_path) == [] and damage(tmp_path, required=["a.txt"]) == []
+    assert damage(tmp_path, required=["a.txt", "b.txt"]) == ["COMPLETE does not list b.txt"]
+    (tmp_path / "log.txt").write_text("changed: not listed, not checked")
+    assert damage(tmp_path) == []
+    (tmp_path / "a.txt").write_text("ab")
+    assert damage(tmp_path) == ["a.txt: 2 bytes, 1 expected"]
 
 
 def test_a_held_lock_is_refused_without_blocking(tmp_path: Path) -> None:

@@ -65,7 +65,7 @@ from forgetting_bench.config import require
 from forgetting_bench.errors import CheckpointError
 from forgetting_bench.provenance import code_fingerprint
 from forgetting_bench.seeding import derive_seed
-from forgetting_bench.storage import atomic_write_json, file_lock, manifest, verify
+from forgetting_bench.storage import atomic_write_json, damage, file_lock, seal
 from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
 from forgetting_bench.testbeds.sequences import load_sequence
 from forgetting_bench.testbeds.stitched import StitchedEnv
@@ -262,10 +262,10 @@ def pretrain(config: PretrainConfig, cache: Path) -> Pretrained:
     cache = Path(cache)
     key = config.key
     final = cache / key
-    if not _damage(final):
+    if not damage(final, FILES):
         return Pretrained(final, config)
     with file_lock(cache / f".{key}.lock"):
-        problems = _damage(final)
+        problems = damage(final, FILES)
         if not problems:  # another process built it while this one waited
             return Pretrained(final, config)
         if final.exists():
@@ -304,20 +304,7 @@ def _build(config: PretrainConfig, out: Path) -> None:
     summary["key"], summary["key_inputs"] = _digest(inputs), inputs
     atomic_write_json(out / "config.json", asdict(config))
     atomic_write_json(out / "summary.json", summary)
-    atomic_write_json(out / "COMPLETE", manifest(out, exclude={"COMPLETE"}))
-
-
-def _damage(path: Path) -> list[str]:
-    """What is wrong with the artefact directory ``path``: empty if its files are whole."""
-    try:
-        listed = json.loads((path / "COMPLETE").read_text())
-    except FileNotFoundError:
-        return ["COMPLETE: missing"]
-    except (OSError, ValueError) as error:
-        return [f"COMPLETE: unreadable ({error})"]
-    if not isinstance(listed, dict) or not set(FILES) <= set(listed):
-        return ["COMPLETE: not a manifest of the artefact's files"]
-    return verify(path, listed)
+    seal(out, FILES)
 
 
 def open_pretrained(path: Path) -> Pretrained:
@@ -325,7 +312,7 @@ def open_pretrained(path: Path) -> Pretrained:
     path = Path(path)
     if not (path / "COMPLETE").is_file():
         raise CheckpointError(f"{str(path)!r} is not a complete pre-trained model (no COMPLETE)")
-    if problems := _damage(path):
+    if problems := damage(path, FILES):
         raise CheckpointError(f"damaged pre-trained model {str(path)!r}: {'; '.join(problems)}")
     try:
         config = PretrainConfig(**json.loads((path / "config.json").read_text()))

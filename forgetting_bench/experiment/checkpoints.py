@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import importlib.util
-import json
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -29,9 +28,8 @@ import pandas as pd
 from stable_baselines3.common.logger import KVWriter, Logger, TensorBoardOutputFormat
 
 from forgetting_bench.experiment.rundir import now
-from forgetting_bench.storage import atomic_write_json, atomic_write_text, manifest, verify
-
-COMPLETE = "COMPLETE"
+from forgetting_bench.storage import MARKER as COMPLETE
+from forgetting_bench.storage import atomic_write_text, damage, seal
 
 
 class Checkpoints:
@@ -44,26 +42,12 @@ class Checkpoints:
         """The checkpoints marked complete, oldest first (whole or damaged)."""
         return [p for p in self._steps() if (p / COMPLETE).is_file()]
 
-    @staticmethod
-    def damage(directory: Path) -> list[str]:
-        """What is wrong with the checkpoint marked complete in ``directory``: one line per
-        missing, resized or altered file of its manifest, or why the marker cannot be read;
-        empty for a whole checkpoint."""
-        try:
-            marker = json.loads((directory / COMPLETE).read_text(encoding="utf-8"))
-        except (OSError, ValueError) as error:
-            return [f"{COMPLETE} unreadable ({error})"]
-        files = marker.get("files") if isinstance(marker, dict) else None
-        if not isinstance(files, dict) or not files:
-            return [f"{COMPLETE} lists no files (written by an older version)"]
-        return verify(directory, files)
-
     def latest(self) -> tuple[int, Path] | None:
         """The step and directory of the newest whole checkpoint (marked complete, and every
         file as its manifest records it), if any; damaged newer ones are skipped, not removed
         (:meth:`discard_damaged` does that)."""
         for directory in reversed(self._marked()):
-            if not self.damage(directory):
+            if not damage(directory):
                 return int(directory.name), directory
         return None
 
@@ -77,7 +61,7 @@ class Checkpoints:
         return one line for each, naming it and what is wrong."""
         lines = []
         for directory in self._marked():
-            problems = self.damage(directory)
+            problems = damage(directory)
             if problems:
                 shutil.rmtree(directory, ignore_errors=True)
                 lines.append(f"checkpoint {directory} is damaged ({'; '.join(problems)}); removed")
@@ -93,8 +77,7 @@ class Checkpoints:
             shutil.rmtree(directory)
         directory.mkdir(parents=True)
         yield directory
-        files = manifest(directory, exclude={COMPLETE})
-        atomic_write_json(directory / COMPLETE, {"written_at": now(), "files": files})
+        seal(directory, written_at=now())
         fallback = None
         for other in reversed(self._steps()):
             if other == directory:
@@ -112,8 +95,9 @@ class Checkpoints:
             (p for p in self.root.iterdir() if p.name.isdigit()), key=lambda p: int(p.name)
         )
 
-    def _whole(self, directory: Path) -> bool:
-        return (directory / COMPLETE).is_file() and not self.damage(directory)
+    @staticmethod
+    def _whole(directory: Path) -> bool:
+        return not damage(directory)
 
 
 LOG_COLUMNS = ["step", "key", "value"]

@@ -53,9 +53,9 @@ from forgetting_bench.storage import (
     atomic_write_arrays,
     atomic_write_json,
     atomic_write_text,
-    manifest,
+    damage,
+    seal,
     to_json,
-    verify,
 )
 
 CELLS = "cells"
@@ -152,16 +152,7 @@ class RunDirectory:
         """What is wrong with a cell marked complete: one line per missing, resized or altered
         file of the manifest in ``COMPLETE``, or why the marker itself cannot be read; empty for
         a whole cell (and for one not marked complete, which :attr:`marked_complete` tells)."""
-        if not self.marked_complete:
-            return []
-        try:
-            marker = self._json(COMPLETE)
-        except RunDirectoryError as error:
-            return [str(error)]
-        files = marker.get("files") if isinstance(marker, dict) else None
-        if not isinstance(files, dict) or not files:
-            return [f"{COMPLETE} lists no files (written by an older version, or not by `run`)"]
-        return verify(self.path, files)
+        return damage(self.path) if self.marked_complete else []
 
     @property
     def failed(self) -> bool:
@@ -217,11 +208,7 @@ class RunDirectory:
         if result.arrays:
             atomic_write_arrays(self.path / ARRAYS, result.arrays)
         vouched = [n for n in (CONFIG, RUN, METRICS, SUMMARY, ARRAYS) if (self.path / n).is_file()]
-        files = {n: e for n, e in manifest(self.path).items() if n in vouched}
-        atomic_write_json(
-            self.path / COMPLETE,
-            {"finished_at": now(), "wall_seconds": round(wall_seconds, 3), "files": files},
-        )
+        seal(self.path, vouched, finished_at=now(), wall_seconds=round(wall_seconds, 3))
         shutil.rmtree(self.path / CHECKPOINTS, ignore_errors=True)
         (self.path / PROGRESS).unlink(missing_ok=True)
 
