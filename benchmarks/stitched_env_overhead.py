@@ -28,8 +28,8 @@ from collections.abc import Callable
 import gymnasium as gym
 import numpy as np
 
-from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
-from forgetting_bench.testbeds.sequences import load_sequence
+from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
+from forgetting_bench.testbeds.robotic.sequences import load_sequence
 from forgetting_bench.testbeds.stitched import StitchedEnv
 
 T = 200

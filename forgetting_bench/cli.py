@@ -21,7 +21,7 @@ from forgetting_bench import __version__
 from forgetting_bench.errors import ConfigError, ForgettingBenchError, RunDirectoryError
 
 if TYPE_CHECKING:
-    from forgetting_bench.experiment.rundir import RunDirectory
+    from forgetting_bench.runs.rundir import RunDirectory
 
 PROG = "forgetting-bench"
 
@@ -75,8 +75,8 @@ def _config_from_args(cls: type, args: argparse.Namespace) -> Any:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from forgetting_bench.agents.reinforce import AppleConfig
-    from forgetting_bench.testbeds.two_state_mdp import MDPConfig
+    from forgetting_bench.testbeds.apple.reinforce import AppleConfig
+    from forgetting_bench.testbeds.mdp.two_state_mdp import MDPConfig
 
     parser = _Parser(
         prog=PROG,
@@ -195,9 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
+    from forgetting_bench import registry
     from forgetting_bench.experiment.matrix import load_matrix, shipped_matrices
-    from forgetting_bench.experiment.testbeds import TESTBEDS
-    from forgetting_bench.testbeds.sequences import load_sequence, shipped_sequences
+    from forgetting_bench.testbeds.robotic.sequences import load_sequence, shipped_sequences
 
     if args.what in ("all", "sequences"):
         print("sequences:")
@@ -208,11 +208,15 @@ def _cmd_list(args: argparse.Namespace) -> int:
                 f"pre-trained: {', '.join(seq.pretrained)}"
             )
     if args.what in ("all", "methods"):
-        print("testbeds and methods:")
-        for name, bed in TESTBEDS.items():
+        print("testbeds and the methods they run:")
+        for name, bed in registry.testbeds.items():
             print(f"  {name:14s} {bed.description}")
-            for method, spec in bed.methods.items():
-                print(f"    {method:12s} {spec.description}")
+            print(f"    methods: {', '.join(m for m in registry.methods if bed.supports(m))}")
+        print("methods (params.<method>.<parameter> in a matrix):")
+        for name, method in registry.methods.items():
+            print(f"  {name:14s} {method.description}")
+            for parameter in method.parameters().values():
+                print(f"    {parameter.name} = {parameter.default!r} ({parameter.type_name})")
     if args.what in ("all", "presets"):
         print("matrices and presets (run NAME or NAME:PRESET):")
         for name in shipped_matrices():
@@ -316,7 +320,7 @@ def _backend(args: argparse.Namespace) -> Any:
 def _cmd_run(args: argparse.Namespace) -> int:
     from forgetting_bench.experiment.executor import run_cells
     from forgetting_bench.experiment.matrix import load_matrix
-    from forgetting_bench.experiment.rundir import (
+    from forgetting_bench.runs.rundir import (
         RunDirectory,
         command_line,
         record_matrix,
@@ -396,7 +400,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from forgetting_bench.testbeds.check import check_sequence
+    from forgetting_bench.testbeds.robotic.check import check_sequence
 
     if args.noise < 0:
         raise ConfigError(f"invalid --noise {args.noise}; valid: a number >= 0")
@@ -417,7 +421,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 def _cmd_mdp(args: argparse.Namespace) -> int:
     from forgetting_bench.storage import to_json
-    from forgetting_bench.testbeds.two_state_mdp import MDPConfig, run_mdp
+    from forgetting_bench.testbeds.mdp.two_state_mdp import MDPConfig, run_mdp
 
     result = run_mdp(_config_from_args(MDPConfig, args), seed=0)
     if args.json:
@@ -429,9 +433,9 @@ def _cmd_mdp(args: argparse.Namespace) -> int:
 
 
 def _cmd_apple(args: argparse.Namespace) -> int:
-    from forgetting_bench.agents.reinforce import AppleConfig, summarise_seeds
     from forgetting_bench.config import to_dict
     from forgetting_bench.storage import to_json
+    from forgetting_bench.testbeds.apple.reinforce import AppleConfig, summarise_seeds
 
     config = _config_from_args(AppleConfig, args)
     summary = summarise_seeds(config, range(args.seeds), pretrain=args.method == "finetune")

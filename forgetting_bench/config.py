@@ -52,7 +52,7 @@ def field_docs(cls: type) -> dict[str, str]:
     return {f.name: docs.get(f.name, "") for f in dataclasses.fields(cls)}
 
 
-def _coerce(name: str, value: Any, annotation: Any) -> Any:
+def coerce(name: str, value: Any, annotation: Any) -> Any:
     """Check ``value`` against a field's type; ints are accepted where floats are expected."""
     origin = typing.get_origin(annotation)
     if origin is typing.Literal:
@@ -65,7 +65,7 @@ def _coerce(name: str, value: Any, annotation: Any) -> Any:
     if origin in (typing.Union, types.UnionType):
         for arg in typing.get_args(annotation):
             try:
-                return _coerce(name, value, arg)
+                return coerce(name, value, arg)
             except ConfigError:
                 continue
         raise ConfigError(f"invalid value {value!r} for {name!r}; expected {annotation}")
@@ -73,7 +73,7 @@ def _coerce(name: str, value: Any, annotation: Any) -> Any:
         (item,) = {a for a in typing.get_args(annotation) if a is not Ellipsis}
         if not isinstance(value, list | tuple):
             raise ConfigError(f"invalid value {value!r} for {name!r}; expected a list")
-        return tuple(_coerce(name, v, item) for v in value)
+        return tuple(coerce(name, v, item) for v in value)
     if annotation is type(None):
         if value is not None:
             raise ConfigError(f"invalid value {value!r} for {name!r}; expected none")
@@ -97,7 +97,7 @@ def from_mapping(cls: type[C], values: Mapping[str, Any], what: str = "option") 
     for key in values:
         if key not in fields:
             raise UnknownNameError(f"{what} for {cls.__name__}", key, list(fields))
-    kwargs = {k: _coerce(k, v, hints[k]) for k, v in values.items()}
+    kwargs = {k: coerce(k, v, hints[k]) for k, v in values.items()}
     return cls(**kwargs)
 
 

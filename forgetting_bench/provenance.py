@@ -1,4 +1,5 @@
-"""What produced a result: a fingerprint of the code, recorded beside what it made.
+"""What produced a result, and when: the code's fingerprint, the git commit, the system and the
+package versions, recorded beside what it made.
 
 A git commit names the code only in a git checkout; an installed wheel has none. The fingerprint
 is a hash of the package's own source files, so a cached artefact or a results cell can tell
@@ -9,9 +10,16 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import platform
+import subprocess
+from datetime import UTC, datetime
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import Any
 
 PACKAGE = Path(__file__).resolve().parent
+PACKAGES = ("forgetting-bench", "numpy", "scipy", "pandas", "torch", "gymnasium", "matplotlib")
+"""The distributions whose versions a cell's ``run.json`` records."""
 
 
 @functools.cache
@@ -33,3 +41,51 @@ def code_fingerprint(*subpackages: str) -> str:
         digest.update(path.relative_to(PACKAGE).as_posix().encode() + b"\0")
         digest.update(path.read_bytes() + b"\0")
     return digest.hexdigest()[:16]
+
+
+def now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def git_commit(path: Path) -> str | None:
+    """The commit of the git work tree holding ``path`` (``+dirty`` if modified), else None."""
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(path), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(path), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("+dirty" if dirty else "")
+
+
+@functools.cache
+def system_info() -> dict[str, Any]:
+    """Python, platform, versions of the packages that shape the numbers, the git commit and
+    the fingerprint of the package's code (:func:`~forgetting_bench.provenance.code_fingerprint`).
+
+    Taken once per process, at its first cell: a worker keeps the code it imported, so later
+    edits of the source tree must not be credited to its later cells. (Do not mutate.)"""
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = version(name)
+        except PackageNotFoundError:
+            versions[name] = None
+    return {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "packages": versions,
+        "git_commit": git_commit(PACKAGE),
+        "code": code_fingerprint(),
+    }

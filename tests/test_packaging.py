@@ -13,7 +13,7 @@ CHECK = """
 import pathlib, sys
 import forgetting_bench
 from forgetting_bench.data import data_dir
-from forgetting_bench.testbeds.sequences import load_sequence, shipped_sequences
+from forgetting_bench.testbeds.robotic.sequences import load_sequence, shipped_sequences
 from forgetting_bench.experiment.matrix import load_matrix
 site = pathlib.Path(sys.argv[1]).resolve()
 package = pathlib.Path(forgetting_bench.__file__).resolve()

@@ -67,6 +67,7 @@ class RegularisedPPO(RegularisedAlgorithm, PPO):
 
         entropy_losses = []
         penalty_logs: dict[str, list[float]] = {}  # [fb]
+        self._advance_regularisers()  # [fb] schedules per environment step
         replaces_entropy = self._entropy_replaced()  # [fb]
         pg_losses, value_losses = [], []
         clip_fractions = []

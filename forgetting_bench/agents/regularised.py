@@ -91,6 +91,20 @@ class RegularisedAlgorithm(BaseAlgorithm):
         for reg in self.regularisers:
             reg.start(self.network_for(reg), data)
         self.finetuning = True
+        self._timesteps_seen = self.num_timesteps
+
+    def _advance_regularisers(self) -> None:
+        """Before an update: tell the regularisers the environment steps collected since the
+        last one (all of them when a ``learn(reset_num_timesteps=True)`` restarted the count;
+        the count is saved with the agent, so a resumed run goes on where it stopped)."""
+        if not self.finetuning:
+            return
+        seen = getattr(self, "_timesteps_seen", 0)
+        steps = self.num_timesteps - seen if self.num_timesteps >= seen else self.num_timesteps
+        self._timesteps_seen = self.num_timesteps
+        if steps > 0:
+            for reg in self.regularisers:
+                reg.advance(steps)
 
     def end_finetuning(self) -> None:
         for reg in self.regularisers:

@@ -64,6 +64,7 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
         ent_coef_losses, ent_coefs = [], []
         actor_losses, critic_losses = [], []
         penalty_logs: dict[str, list[float]] = {}  # [fb]
+        self._advance_regularisers()  # [fb] schedules per environment step
         replaces_entropy = self._entropy_replaced()  # [fb]
 
         for gradient_step in range(gradient_steps):

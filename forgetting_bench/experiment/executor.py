@@ -29,9 +29,9 @@ from typing import Any, Protocol
 
 from tqdm import tqdm
 
+from forgetting_bench import registry
 from forgetting_bench.experiment.matrix import Cell
-from forgetting_bench.experiment.rundir import CellLockedError, RunDirectory
-from forgetting_bench.experiment.testbeds import testbed
+from forgetting_bench.runs.rundir import CellLockedError, RunDirectory
 
 
 @dataclass
@@ -94,10 +94,11 @@ def execute_cell(cell: Cell, results: Path, command: list[str]) -> str | None:
         with run_dir.lock():
             if run_dir.complete:  # finished by another process since the driver looked
                 return None
-            method = testbed(cell.testbed).method(cell.method)
+            registry.load_plugins(cell.plugins)  # in a fresh worker: what the cell names
+            bed = registry.testbeds[cell.testbed]
             run_dir.start(cell.to_dict(), command)
-            resume = {"work_dir": run_dir.path} if method.resumable else {}
-            result = method.run(cell.config, cell.seed, **resume)
+            resume = {"work_dir": run_dir.path} if bed.resumable else {}
+            result = bed.run(cell.config, cell.seed, cell.method_config, **resume)
             run_dir.finish(result, time.perf_counter() - start)
     except CellLockedError as error:
         return str(error)

@@ -3,9 +3,13 @@
 A matrix file (see ``baselines/toy.toml``) holds ``[[experiment]]`` tables and ``[presets.NAME]``
 tables. An experiment names a testbed, its methods, fixed ``params``, a ``grid`` of parameters
 to sweep (the cartesian product is taken) and its seeds (a count ``n`` meaning seeds 0..n-1, or an
-explicit list). A preset rescales the whole matrix: it may replace every experiment's seeds and
-override parameters per testbed (``[presets.smoke.params.apple]``). A matrix is named by its file
-stem; ``NAME:PRESET`` picks a preset, otherwise the file's ``default_preset``.
+explicit list). In ``params`` and ``grid`` a table named after a method holds that method's
+parameters (``params.bc = { memory_size = 1_000 }``, ``grid.kl = { mode = ["kickstarting",
+"vpt"] }``): they reach only that method's cells. A preset rescales the whole matrix: it may
+replace every experiment's seeds and override parameters per testbed
+(``[presets.smoke.params.apple]``, method tables included). A matrix is named by its file stem;
+``NAME:PRESET`` picks a preset, otherwise the file's ``default_preset``. ``plugins`` lists
+modules to import first (``docs/extending.md``): what they register can be named.
 
 Expansion gives :class:`Cell` objects, one per (testbed, method, parameters, seed), each with a
 deterministic run id. Everything is validated before anything runs or is written.
@@ -22,49 +26,68 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from forgetting_bench import registry
 from forgetting_bench.config import from_mapping, to_dict
 from forgetting_bench.data import data_dir
 from forgetting_bench.errors import ConfigError, UnknownNameError
-from forgetting_bench.experiment.testbeds import TESTBEDS, testbed
+from forgetting_bench.methods import MethodConfig
 
-_MATRIX_KEYS = ("description", "default_preset", "experiment", "presets")
+_MATRIX_KEYS = ("description", "default_preset", "plugins", "experiment", "presets")
 _EXPERIMENT_KEYS = ("name", "testbed", "methods", "seeds", "params", "grid")
 _PRESET_KEYS = ("description", "seeds", "params")
 
 
 @dataclass(frozen=True)
 class Cell:
-    """One run: a testbed, a method, a fully resolved config and a seed."""
+    """One run: a testbed, a method with its parameters, a fully resolved config and a seed."""
 
     testbed: str
     method: str
     config: Any
     """The testbed's config dataclass, every field resolved."""
     seed: int
+    method_params: Mapping[str, Any] = field(default_factory=dict)
+    """Every parameter of the method (defaults filled in); empty for a method without any."""
+    plugins: tuple[str, ...] = ()
+    """The plugin modules to import before the cell runs (the matrix's ``plugins``)."""
+
+    @property
+    def method_config(self) -> MethodConfig:
+        return MethodConfig(self.method, dict(self.method_params))
 
     def to_dict(self) -> dict[str, Any]:
         """The cell as ``config.json`` records it: its testbed, method, seed, every parameter
-        and, for testbeds whose parameters name data (a sequence), what they resolve to now."""
-        data = {
+        (the method's as ``method_params``, when it has any), the plugins it needs and, for
+        testbeds whose parameters name data (a sequence), what they resolve to now."""
+        data: dict[str, Any] = {
             "testbed": self.testbed,
             "method": self.method,
             "seed": self.seed,
             "params": to_dict(self.config),
         }
-        resolve = testbed(self.testbed).resolve
+        if self.method_params:
+            data["method_params"] = dict(self.method_params)
+        if self.plugins:
+            data["plugins"] = list(self.plugins)
+        resolve = registry.testbeds[self.testbed].resolve
         if resolve is not None:
             data["resolved"] = resolve(self.config)
         return data
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Cell:
-        bed = testbed(data["testbed"])
-        bed.method(data["method"])
+        plugins = tuple(data.get("plugins", ()))
+        registry.load_plugins(plugins)
+        bed = registry.testbeds[data["testbed"]]
+        method = _method(bed, data["testbed"], data["method"])
+        configured = method.configure(data["method"], data.get("method_params", {}))
         return cls(
             data["testbed"],
             data["method"],
             from_mapping(bed.config, data["params"]),
             int(data["seed"]),
+            configured.params,
+            plugins,
         )
 
     @property
@@ -77,8 +100,22 @@ class Cell:
             for f in fields(self.config)
             if getattr(self.config, f.name) != getattr(default, f.name)
         )
+        defaults = registry.methods[self.method].parameters()
+        changed += "".join(
+            f"-{name}{value}"
+            for name, value in self.method_params.items()
+            if value != defaults[name].default
+        )
         slug = changed if len(changed) <= 60 else ""
         return f"{self.testbed}-{self.method}{slug}-s{self.seed}-{digest[:10]}".replace("/", "_")
+
+
+def _method(bed: Any, bed_name: str, name: str) -> Any:
+    """The registered method ``name``, if testbed ``bed`` runs it."""
+    method = registry.methods[name]
+    if not bed.supports(name):
+        raise UnknownNameError("method", name, list(bed.methods))
+    return method
 
 
 @dataclass(frozen=True)
@@ -91,6 +128,10 @@ class Experiment:
     seeds: tuple[int, ...]
     params: Mapping[str, Any] = field(default_factory=dict)
     grid: Mapping[str, tuple[Any, ...]] = field(default_factory=dict)
+    method_params: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """method -> its fixed parameters (``params.<method>``)."""
+    method_grid: Mapping[str, Mapping[str, tuple[Any, ...]]] = field(default_factory=dict)
+    """method -> its swept parameters (``grid.<method>``)."""
 
 
 @dataclass(frozen=True)
@@ -100,6 +141,7 @@ class Preset:
     description: str = ""
     seeds: tuple[int, ...] | None = None
     params: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """testbed -> the parameters it overrides (method tables included, as in ``params``)."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +153,7 @@ class Matrix:
     experiments: tuple[Experiment, ...]
     presets: Mapping[str, Preset]
     default_preset: str
+    plugins: tuple[str, ...] = ()
 
     def preset(self, name: str | None) -> Preset:
         name = self.default_preset if name is None else name
@@ -126,28 +169,60 @@ class Matrix:
         chosen = self.preset(preset)
         cells: dict[str, Cell] = {}
         for exp in self.experiments:
-            bed = testbed(exp.testbed)
-            overrides = dict(chosen.params.get(exp.testbed, {}))
+            bed = registry.testbeds[exp.testbed]
+            overrides, method_overrides = _split(chosen.params.get(exp.testbed, {}))
             clash = sorted(set(overrides) & set(exp.grid))
+            clash += sorted(
+                f"{m}.{k}" for m, table in method_overrides.items()
+                for k in set(table) & set(exp.method_grid.get(m, {}))
+            )  # fmt: skip
             if clash:
                 raise ConfigError(
                     f"matrix {self.name!r}: preset overrides {', '.join(clash)}, which experiment "
                     f"{exp.name!r} sweeps in its grid; override only fixed params"
                 )
-            keys = list(exp.grid)
-            for values in itertools.product(*(exp.grid[k] for k in keys)):
-                params = {**exp.params, **overrides, **dict(zip(keys, values, strict=True))}
+            where = f"matrix {self.name!r}, experiment {exp.name!r}"
+            for params in _product({**exp.params, **overrides}, exp.grid):
                 try:
                     config = from_mapping(bed.config, params)
                 except ConfigError as error:
-                    raise ConfigError(
-                        f"matrix {self.name!r}, experiment {exp.name!r}: {error}"
-                    ) from None
+                    raise ConfigError(f"{where}: {error}") from None
                 for method in exp.methods:
-                    for seed in chosen.seeds if chosen.seeds is not None else exp.seeds:
-                        cell = Cell(exp.testbed, method, config, seed)
-                        cells.setdefault(cell.run_id, cell)
+                    fixed = {**exp.method_params.get(method, {}),
+                             **method_overrides.get(method, {})}  # fmt: skip
+                    for values in _product(fixed, exp.method_grid.get(method, {})):
+                        try:
+                            configured = registry.methods[method].configure(method, values)
+                            if bed.check is not None:
+                                bed.check(config, configured)
+                        except ConfigError as error:
+                            raise ConfigError(f"{where}: {error}") from None
+                        for seed in chosen.seeds if chosen.seeds is not None else exp.seeds:
+                            cell = Cell(exp.testbed, method, config, seed, configured.params,
+                                        self.plugins)  # fmt: skip
+                            cells.setdefault(cell.run_id, cell)
         return list(cells.values())
+
+
+def _product(fixed: Mapping[str, Any], grid: Mapping[str, tuple[Any, ...]]) -> list[dict]:
+    """``fixed`` with every combination of the ``grid``'s values, in order."""
+    keys = list(grid)
+    return [
+        {**fixed, **dict(zip(keys, values, strict=True))}
+        for values in itertools.product(*(grid[k] for k in keys))
+    ]
+
+
+def _split(params: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Mapping[str, Any]]]:
+    """A ``params`` (or ``grid``) table -> the testbed's parameters and the method tables (the
+    keys that are method names and hold tables)."""
+    testbed, methods = {}, {}
+    for key, value in params.items():
+        if isinstance(value, Mapping) and key in registry.methods:
+            methods[key] = value
+        else:
+            testbed[key] = value
+    return testbed, methods
 
 
 def _check_keys(table: Any, allowed: tuple[str, ...], where: str) -> Mapping[str, Any]:
@@ -178,9 +253,30 @@ def _seeds(value: Any, where: str) -> tuple[int, ...]:
     )
 
 
-def _check_params(bed_name: str, params: Any, where: str) -> Mapping[str, Any]:
-    known = tuple(f.name for f in fields(testbed(bed_name).config))
-    return _check_keys(params, known, f"params of {where} (testbed {bed_name!r})")
+def _check_params(
+    bed_name: str, params: Any, methods: tuple[str, ...], where: str
+) -> tuple[dict[str, Any], dict[str, Mapping[str, Any]]]:
+    """``params`` (or ``grid``) of testbed ``bed_name`` split into the testbed's parameters and
+    the tables of ``methods``, every key checked."""
+    if not isinstance(params, Mapping):
+        raise ConfigError(f"params of {where} must be a table, got {params!r}")
+    testbed, method_tables = _split(params)
+    known = tuple(f.name for f in fields(registry.testbeds[bed_name].config))
+    _check_keys(testbed, known, f"params of {where} (testbed {bed_name!r})")
+    for method in method_tables:
+        if method not in methods:
+            raise ConfigError(
+                f"{where}: params for method {method!r}, which it does not run "
+                f"(its methods: {', '.join(methods)})"
+            )
+    return testbed, method_tables
+
+
+def _grid(values: Mapping[str, Any], where: str) -> dict[str, tuple[Any, ...]]:
+    for key, listed in values.items():
+        if not isinstance(listed, list) or not listed:
+            raise ConfigError(f"{where}: grid.{key} must be a non-empty list, got {listed!r}")
+    return {k: tuple(v) for k, v in values.items()}
 
 
 def _experiment(raw: Any, index: int, matrix: str) -> Experiment:
@@ -190,35 +286,46 @@ def _experiment(raw: Any, index: int, matrix: str) -> Experiment:
         raise ConfigError(f"{where}: missing 'testbed'")
     name = raw.get("name", f"{raw['testbed']}-{index + 1}")
     where = f"matrix {matrix!r}, experiment {name!r}"
-    bed = testbed(raw["testbed"])
-    methods = raw.get("methods", list(bed.methods)[:1])
+    bed = registry.testbeds[raw["testbed"]]
+    methods = raw.get("methods", list(bed.methods or registry.methods)[:1])
     if not isinstance(methods, list) or not methods:
         raise ConfigError(f"{where}: methods must be a non-empty list, got {methods!r}")
     for method in methods:
-        bed.method(method)
-    params = _check_params(raw["testbed"], raw.get("params", {}), where)
-    grid = _check_params(raw["testbed"], raw.get("grid", {}), where)
-    for key, values in grid.items():
-        if not isinstance(values, list) or not values:
-            raise ConfigError(f"{where}: grid.{key} must be a non-empty list, got {values!r}")
+        _method(bed, raw["testbed"], method)
+    methods = tuple(methods)
+    params, method_params = _check_params(raw["testbed"], raw.get("params", {}), methods, where)
+    grid, method_grid = _check_params(raw["testbed"], raw.get("grid", {}), methods, where)
+    grid = _grid(grid, where)
+    for key in grid:
         if key in params:
             raise ConfigError(f"{where}: {key!r} is both in params and in grid; keep one")
+    swept = {m: _grid(table, f"{where}, {m}") for m, table in method_grid.items()}
+    for method, table in swept.items():
+        for key in table:
+            if key in method_params.get(method, {}):
+                raise ConfigError(
+                    f"{where}: {method}.{key} is both in params and in grid; keep one"
+                )
     return Experiment(
         name=str(name),
         testbed=raw["testbed"],
-        methods=tuple(methods),
+        methods=methods,
         seeds=_seeds(raw.get("seeds", 1), where),
-        params=dict(params),
-        grid={k: tuple(v) for k, v in grid.items()},
+        params=params,
+        grid=grid,
+        method_params={m: dict(v) for m, v in method_params.items()},
+        method_grid=swept,
     )
 
 
 def _preset(raw: Any, name: str, matrix: str) -> Preset:
     where = f"matrix {matrix!r}, preset {name!r}"
     raw = _check_keys(raw, _PRESET_KEYS, where)
-    params = _check_keys(raw.get("params", {}), tuple(TESTBEDS), f"params of {where}")
+    params = _check_keys(raw.get("params", {}), tuple(registry.testbeds), f"params of {where}")
     for bed_name, table in params.items():
-        _check_params(bed_name, table, where)
+        _, method_tables = _check_params(bed_name, table, tuple(registry.methods), where)
+        for method, values in method_tables.items():
+            registry.methods[method].configure(method, values)  # a typo fails here, not later
     return Preset(
         description=str(raw.get("description", "")),
         seeds=_seeds(raw["seeds"], where) if "seeds" in raw else None,
@@ -226,13 +333,23 @@ def _preset(raw: Any, name: str, matrix: str) -> Preset:
     )
 
 
+def _plugins(value: Any, matrix: str) -> tuple[str, ...]:
+    if not (isinstance(value, list) and all(isinstance(v, str) and v for v in value)):
+        raise ConfigError(
+            f"matrix {matrix!r}: plugins = {value!r}; give a list of importable module names"
+        )
+    registry.load_plugins(value)
+    return tuple(value)
+
+
 def parse_matrix(text: str, name: str) -> Matrix:
-    """Parse and validate the TOML text of a matrix called ``name``."""
+    """Parse and validate the TOML text of a matrix called ``name`` (importing its plugins)."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"malformed TOML in matrix {name!r}: {error}") from None
     _check_keys(raw, _MATRIX_KEYS, f"matrix {name!r}")
+    plugins = _plugins(raw.get("plugins", []), name)
     experiments = raw.get("experiment", [])
     if not isinstance(experiments, list) or not experiments:
         raise ConfigError(f"matrix {name!r} has no [[experiment]] tables")
@@ -244,6 +361,7 @@ def parse_matrix(text: str, name: str) -> Matrix:
         experiments=tuple(_experiment(e, i, name) for i, e in enumerate(experiments)),
         presets=presets,
         default_preset=default,
+        plugins=plugins,
     )
     for preset in matrix.presets:  # validate every preset's cells now, not when it is first used
         matrix.cells(preset)

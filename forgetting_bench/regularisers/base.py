@@ -6,11 +6,13 @@ fine-tuning. Its life (Avalanche's habit, with the phase boundary explicit as in
 1. ``start(network, data)`` once, when fine-tuning begins: capture what must be retained (an
    anchor copy of the parameters, a Fisher estimate, the pre-trained policy's outputs on
    pre-training states, a frozen copy of the policy).
-2. ``penalty(network, observations)`` at every gradient step: a scalar tensor, already scaled by
+2. ``advance(env_steps)`` before each update: fine-tuning has taken ``env_steps`` more
+   environment steps since the last call (for schedules per environment step: KL's decay).
+3. ``penalty(network, observations)`` at every gradient step: a scalar tensor, already scaled by
    the coefficient, to be *added* to the network's loss. ``observations`` is the online batch
    (used by kickstarting; others ignore it). Its gradient flows into ``network``'s parameters
    only, never into what the regulariser retained.
-3. ``end()`` when fine-tuning ends (optional).
+4. ``end()`` when fine-tuning ends (optional).
 
 A regulariser never mutates the network or reads an agent's private fields; agents call the
 hooks. ``state_dict()``/``load_state_dict()`` carry its retained state (tensors only) so agents
@@ -58,6 +60,9 @@ class Regulariser(ABC):
 
     name: str = "regulariser"
     """Short name; the agent logs the penalty as ``reg/<name>`` (``reg/critic_<name>``)."""
+    summary: str = ""
+    """One line saying what it retains, for ``forgetting-bench list`` (the method of fine-tuning
+    with it alone is described so)."""
 
     def __init__(self, coef: float, target: Literal["actor", "critic"] = "actor") -> None:
         if coef < 0:
@@ -77,6 +82,10 @@ class Regulariser(ABC):
 
     def start(self, network: nn.Module, data: PretrainData | None) -> None:  # noqa: B027 (optional hook)
         """Fine-tuning begins: capture what must be retained from ``network``."""
+
+    def advance(self, env_steps: int) -> None:  # noqa: B027 (optional hook)
+        """Fine-tuning has taken ``env_steps`` more environment steps (the agent calls this
+        before each update, with the steps collected since the last one)."""
 
     @abstractmethod
     def penalty(self, network: nn.Module, observations: torch.Tensor) -> torch.Tensor:

@@ -43,6 +43,7 @@ class BCExpertLogLikelihood(MemoryRegulariser):
     """
 
     name = "bcel"
+    summary = "behavioural cloning of the expert's actions on stored pre-training states (SAC)"
     columns = (frozenset({"observations", "actions"}),)
 
     @override

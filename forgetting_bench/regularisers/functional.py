@@ -274,6 +274,12 @@ def fisher_diagonal(
     return {name: value / len(observations) for name, value in total.items()}
 
 
+def gaussian_log_prob(mean: Tensor, log_std: Tensor, actions: Tensor) -> Tensor:
+    """``(B,)`` log-density of ``actions (B, A)`` under the diagonal Gaussians ``(mean,
+    log_std)`` (summed over action dimensions; nats): PPO's unsquashed policy."""
+    return torch.distributions.Normal(mean, log_std.exp()).log_prob(actions).sum(dim=-1)
+
+
 def squashed_gaussian_log_prob(mean: Tensor, log_std: Tensor, actions: Tensor) -> Tensor:
     """``log π(a | s)`` of SB3's tanh-squashed diagonal Gaussian (pre-tanh ``mean, log_std``),
     tanh correction included, for ``actions`` in (−1, 1); shape of the batch."""

@@ -26,23 +26,24 @@ class KLToPrior(Regulariser):
       nor in the critic's target, and α is not learned; PPO: no entropy bonus).
 
     The KL is the closed-form one (of the diagonal Gaussians, pre-tanh, summed over action
-    dimensions; or of the categoricals), averaged over the batch (nats). ``coef_t`` starts at
-    ``coef`` and is multiplied
-    by ``decay`` after every ``penalty`` call, never going below ``floor``: the ``k``-th call
-    (from 0) uses ``max(coef·decay^k, floor)``.
+    dimensions; or of the categoricals), averaged over the batch (nats). The coefficient decays
+    per environment step of fine-tuning (as VPT's ρ over training; the agents report the steps
+    through :meth:`advance` before each update): after ``t`` steps it is
+    ``coef_t = max(coef·decay^t, floor)``, the same for every gradient step of an update (SAC:
+    one per environment step; PPO: the epochs over a rollout).
 
     ``start`` keeps a frozen deep copy of the network (eval mode, no grad) as π_pre. The saved
-    state holds that copy's ``state_dict`` and ``coef_t``. A fresh regulariser can be given
+    state holds that copy's ``state_dict``, ``coef_t`` and ``env_steps`` (``t``). A fresh regulariser can be given
     ``load_state_dict(saved)`` without ``start``: the prior is then materialised at the first
     ``penalty`` (or by :meth:`verify`) as a deep copy of the network passed there (which must
     have the prior's architecture) loaded with the saved weights. A strict load refuses keys
     other than ``prior.*`` and ``coef_t``, a missing ``coef_t``, and prior weights that do not
     match the network's keys; ``strict=False`` ignores other keys, starts a missing ``coef_t``
-    at ``coef`` and leaves the prior's weights that are missing at the network's.
+    at ``coef`` (and ``env_steps`` at 0) and leaves the prior's weights that are missing at the network's.
 
     Args:
         coef: the initial coefficient (per nat).
-        decay: the factor in (0, 1] applied after each call (1: constant).
+        decay: the factor in (0, 1] per environment step (1: constant).
         floor: the coefficient never decays below this (0 <= floor <= coef).
         mode: ``"kickstarting"`` or ``"vpt"``.
         dist_params: ``(network, obs) -> PolicyParams`` (or a pre-tanh ``(mean, log_std)``);
@@ -51,6 +52,7 @@ class KLToPrior(Regulariser):
     """
 
     name = "kl"
+    summary = "KL to the frozen pi_pre on the online batch: kickstarting, or VPT-style (mode)"
 
     def __init__(
         self,
@@ -70,7 +72,9 @@ class KLToPrior(Regulariser):
         self.decay, self.floor, self.mode = decay, floor, mode
         self.dist_params = dist_params
         self.coef_t = coef
-        """The coefficient the next ``penalty`` call uses."""
+        """The coefficient ``penalty`` uses now."""
+        self.env_steps = 0
+        """Environment steps of fine-tuning so far (``t``)."""
         self._prior: nn.Module | None = None
         self._pending: dict[str, Tensor] | None = None  # loaded weights awaiting a module
         self._strict = True  # how the pending weights were loaded
@@ -84,7 +88,12 @@ class KLToPrior(Regulariser):
     def start(self, network: nn.Module, data: PretrainData | None) -> None:
         self._prior = _frozen_copy(network)
         self._pending = None
-        self.coef_t = self.coef
+        self.coef_t, self.env_steps = self.coef, 0
+
+    @override
+    def advance(self, env_steps: int) -> None:
+        self.env_steps += env_steps
+        self.coef_t = max(self.coef * self.decay**self.env_steps, self.floor)
 
     @override
     def penalty(self, network: nn.Module, observations: Tensor) -> Tensor:
@@ -98,9 +107,7 @@ class KLToPrior(Regulariser):
             divergence = kl(prior_params, params)
         else:
             divergence = kl(params, prior_params)
-        coef_t = self.coef_t
-        self.coef_t = max(self.coef_t * self.decay, self.floor)
-        return coef_t * divergence.mean()
+        return self.coef_t * divergence.mean()
 
     @override
     def state_dict(self) -> dict[str, Tensor]:
@@ -112,21 +119,24 @@ class KLToPrior(Regulariser):
             return {}
         state = {f"prior.{key}": value for key, value in prior_state.items()}
         state["coef_t"] = torch.tensor(self.coef_t, dtype=torch.float64)
+        state["env_steps"] = torch.tensor(self.env_steps, dtype=torch.int64)
         return state
 
     @override
     def load_state_dict(self, state: Mapping[str, Tensor], strict: bool = True) -> None:
         if not state:
             self._prior = self._pending = None
-            self.coef_t = self.coef
+            self.coef_t, self.env_steps = self.coef, 0
             return
         prior_state = strip_prefix(state, "prior.")
         missing = [] if prior_state else ["prior.*"]
-        if strict and "coef_t" not in state:
-            missing.append("coef_t")
-        other = [key for key in state if not key.startswith("prior.") and key != "coef_t"]
+        scalars = ("coef_t", "env_steps")
+        if strict:
+            missing += [key for key in scalars if key not in state]
+        other = [key for key in state if not key.startswith("prior.") and key not in scalars]
         check_keys(self, missing, other, strict)
         self.coef_t = float(state["coef_t"]) if "coef_t" in state else self.coef
+        self.env_steps = int(state["env_steps"]) if "env_steps" in state else 0
         self._pending, self._strict = prior_state, strict
         if self._prior is not None:  # started: into a copy of the prior it has
             self.verify(self._prior)

@@ -42,6 +42,7 @@ class L2(Regulariser):
     """
 
     name = "l2"
+    summary = "L2 towards the pre-trained parameters of the shared trunk"
 
     def __init__(
         self,

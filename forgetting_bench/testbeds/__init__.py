@@ -1,16 +1,63 @@
-"""Testbeds: gymnasium environments, StitchedEnv, sequence loading.
+"""Testbeds: each one a package that owns its env(s), its config, its run function and its
+report section, registered in :data:`forgetting_bench.registry.testbeds`.
 
-Importing this package registers the gymnasium ids: ``forgetting_bench/AppleRetrieval-v0`` and
-``forgetting_bench/RoboticSequence-<sequence>-v<version>`` for every shipped sequence (the id's
-version is the sequence file's, bumped whenever the env's behaviour changes).
+==============  ===========================================================================
+``mdp/``        the two-state MDP of FPC Fig. 2 and App. A (exact gradient ascent)
+``apple/``      AppleRetrieval of FPC App. A.1 (its env, REINFORCE)
+``robotic/``    RoboticSequence of FPC §3 (Meta-World stages stitched into one episode, SAC or PPO)
+``stitched.py`` :class:`~forgetting_bench.testbeds.stitched.StitchedEnv`, which stitches stages
+==============  ===========================================================================
+
+Importing this package registers the gymnasium ids (by entry-point strings, importing no env):
+``forgetting_bench/AppleRetrieval-v0``, and ``forgetting_bench/RoboticSequence-<name>-v<version>``
+for every shipped sequence (the id's version is the sequence file's, bumped whenever the env's
+behaviour changes).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
 import gymnasium as gym
 
-from forgetting_bench.testbeds import apple_retrieval  # noqa: F401 (registers AppleRetrieval)
-from forgetting_bench.testbeds.sequences import load_sequence, shipped_sequences
+from forgetting_bench.testbeds.robotic.sequences import load_sequence, shipped_sequences
+
+if TYPE_CHECKING:
+    from forgetting_bench.methods import MethodConfig
+    from forgetting_bench.report.results import Results
+    from forgetting_bench.runs.result import RunResult
+
+
+@dataclass(frozen=True)
+class Testbed:
+    """A testbed as the runner, the report and ``forgetting-bench list`` see it."""
+
+    description: str
+    config: type
+    """Its frozen config dataclass: a matrix's ``params`` for it are that dataclass's fields."""
+    run: Callable[..., RunResult]
+    """``run(config, seed, method)`` -> :class:`~forgetting_bench.runs.result.RunResult`
+    (``method`` a :class:`~forgetting_bench.methods.MethodConfig`), with ``work_dir=`` the run
+    directory when ``resumable``."""
+    methods: Sequence[str] | None = None
+    """The methods it runs (names in :data:`forgetting_bench.registry.methods`); None: all."""
+    resumable: bool = False
+    """``run`` checkpoints into (and resumes from) the ``work_dir`` it is given."""
+    resolve: Callable[[Any], dict[str, Any]] | None = None
+    """``config -> what its names stand for now`` (e.g. a sequence's stages), recorded in each
+    cell's ``config.json`` as ``resolved``, so results are read as they were made."""
+    check: Callable[[Any, MethodConfig], None] | None = None
+    """``(config, method)``: refuse a combination it cannot run (a :class:`ConfigError`), when
+    the matrix is read rather than in a worker."""
+    report: Callable[[Results, Path], list[str]] | None = None
+    """``(results, report directory) -> the Markdown lines of its section`` (empty without
+    cells of it), writing its figures and tables under the report directory."""
+
+    def supports(self, method: str) -> bool:
+        return self.methods is None or method in self.methods
 
 
 def robotic_sequence_id(name: str) -> str:
@@ -18,15 +65,17 @@ def robotic_sequence_id(name: str) -> str:
     return f"forgetting_bench/RoboticSequence-{name}-v{load_sequence(name).version}"
 
 
-def _register_sequences() -> None:
+def _register_envs() -> None:
+    apple = ("forgetting_bench.testbeds.apple.env:AppleRetrievalEnv", {})
+    ids = {"forgetting_bench/AppleRetrieval-v0": apple}
     for name in shipped_sequences():
-        env_id = robotic_sequence_id(name)
+        ids[robotic_sequence_id(name)] = (
+            "forgetting_bench.testbeds.robotic.env:make_robotic_sequence",
+            {"sequence": name},
+        )
+    for env_id, (entry_point, kwargs) in ids.items():
         if env_id not in gym.registry:
-            gym.register(
-                id=env_id,
-                entry_point="forgetting_bench.testbeds.robotic_sequence:make_robotic_sequence",
-                kwargs={"sequence": name},
-            )
+            gym.register(id=env_id, entry_point=entry_point, kwargs=kwargs)
 
 
-_register_sequences()
+_register_envs()

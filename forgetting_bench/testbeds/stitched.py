@@ -1,7 +1,7 @@
 """StitchedEnv (FPC Algorithm 2): several environments solved in sequence within one episode.
 
 Generic over any gymnasium environments with equal observation shapes and one action space that
-report ``info["success"]``; RoboticSequence (:mod:`forgetting_bench.testbeds.robotic_sequence`)
+report ``info["success"]``; RoboticSequence (:mod:`forgetting_bench.testbeds.robotic.env`)
 stitches Meta-World stages with it.
 """
 

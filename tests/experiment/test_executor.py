@@ -15,7 +15,7 @@ import pytest
 
 from forgetting_bench.experiment.executor import execute_cell, run_cells
 from forgetting_bench.experiment.matrix import load_matrix
-from forgetting_bench.experiment.rundir import CELLS, COMPLETE, METRICS, SUMMARY, RunDirectory
+from forgetting_bench.runs.rundir import CELLS, COMPLETE, METRICS, SUMMARY, RunDirectory
 
 
 def _cells(path: Path):

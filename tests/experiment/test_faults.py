@@ -16,8 +16,8 @@ import pandas as pd
 import pytest
 
 from forgetting_bench.cli import main
-from forgetting_bench.experiment.checkpoints import COMPLETE, Checkpoints
-from forgetting_bench.experiment.rundir import (
+from forgetting_bench.runs.checkpoints import COMPLETE, Checkpoints
+from forgetting_bench.runs.rundir import (
     CELLS,
     CHECKPOINTS,
     MATRIX,

@@ -143,7 +143,7 @@ FPC_MATRICES = {  # FPC's Meta-World experiments (SPEC §4): matrix -> what it s
     "main": ("method", {"scratch", "finetune", "l2", "ewc", "bc", "em"}),
     "prefix": ("sequence", {"prefix-1", "prefix-2", "prefix-3", "prefix-4"}),
     "network-size": ("width", {256, 512, 1024}),
-    "bc-memory": ("memory", {100, 1_000, 10_000}),
+    "bc-memory": ("bc.memory_size", {100, 1_000, 10_000}),  # a method's parameter
     "reset-last-layer": ("reset_last_layer", {"none", "actor+critic"}),
     "other-sequences": ("sequence", {"alt", "known-middle", "known-first"}),
 }
@@ -156,7 +156,13 @@ def test_the_fpc_matrices_have_smoke_quick_and_paper_presets(name: str) -> None:
     assert default == "quick" and {"smoke", "quick", "paper"} <= set(matrix.presets)
     key, swept = FPC_MATRICES[name]
     paper = matrix.cells("paper")
-    values = {c.method if key == "method" else getattr(c.config, key) for c in paper}
+    method, _, parameter = key.rpartition(".")
+    values = {
+        c.method if key == "method" else c.method_params[parameter] if method
+        else getattr(c.config, key)
+        for c in paper
+        if c.method == method or not method
+    }  # fmt: skip
     assert values == swept
     assert {c.seed for c in paper} == set(range(20))
     assert all(c.config.steps == 2_000_000 for c in paper)

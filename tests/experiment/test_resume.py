@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from forgetting_bench.experiment.matrix import load_matrix
-from forgetting_bench.experiment.rundir import CELLS, RunDirectory
+from forgetting_bench.runs.rundir import CELLS, RunDirectory
 
 # main:smoke's cell for BC (regulariser state, RNG), with more evaluation points to stop between.
 SMOKE = {c.method: c for c in load_matrix("main")[0].cells("smoke")}

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from forgetting_bench.experiment.matrix import load_matrix
-from forgetting_bench.experiment.rundir import CELLS, RunDirectory
+from forgetting_bench.runs.rundir import CELLS, RunDirectory
 
 SMOKE = load_matrix("main")[0].cells("smoke")
 

@@ -149,7 +149,8 @@ def test_state_round_trip_gives_the_identical_penalty(
     reg = FACTORIES[name]()
     reg.start(actor, data)
     _perturb(actor)
-    reg.penalty(actor, online)  # advance the batch sampler and the decay before saving
+    reg.advance(3)  # the decay (KL's) goes on
+    reg.penalty(actor, online)  # advance the batch sampler before saving
     torch.save(reg.state_dict(), tmp_path / "reg.pt")
     fresh = FACTORIES[name]()
     fresh.load_state_dict(torch.load(tmp_path / "reg.pt", weights_only=True))
@@ -265,12 +266,16 @@ def test_kl_coefficient_decays_to_the_floor(actor: Actor, online: torch.Tensor) 
     prior_mean, prior_log_std = (t.detach() for t in sb3_gaussian_params(actor, online))
     _perturb(actor)
     kl = diag_gaussian_kl(prior_mean, prior_log_std, *sb3_gaussian_params(actor, online)).mean()
+    steps = 0
     for n in range(12):
-        # The n-th call (from 0) uses max(coef·decay^n, floor), and then decays.
-        expected = max(0.5 * 0.8**n, 0.1)
+        # After t environment steps: max(coef·decay^t, floor), whatever the number of calls.
+        expected = max(0.5 * 0.8**steps, 0.1)
         assert reg.coef_t == pytest.approx(expected, rel=1e-12)
-        torch.testing.assert_close(reg.penalty(actor, online), expected * kl)
-    assert reg.coef_t == 0.1
+        for _ in range(n % 3 + 1):  # the gradient steps of one update share the coefficient
+            torch.testing.assert_close(reg.penalty(actor, online), expected * kl)
+        reg.advance(n % 2 + 1)
+        steps += n % 2 + 1
+    assert reg.coef_t == 0.1 and reg.env_steps == steps
 
 
 @pytest.mark.parametrize("mode", ["kickstarting", "vpt"])
@@ -297,12 +302,12 @@ def test_kl_prior_is_frozen_and_loads_into_a_started_copy(
     state = reg.state_dict()
     assert all(not v.requires_grad for v in state.values())
     _perturb(actor)
-    reg.penalty(actor, online)
+    reg.advance(1)
     # A regulariser started on the fine-tuned network, then loaded, has the saved prior.
     other = KLToPrior(decay=0.5)
     other.start(actor, None)
     other.load_state_dict(reg.state_dict())
-    assert other.coef_t == reg.coef_t == 0.25
+    assert other.coef_t == reg.coef_t == 0.25 and other.env_steps == 1
     assert torch.equal(other.penalty(actor, online), reg.penalty(actor, online))
 
 

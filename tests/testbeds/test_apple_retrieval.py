@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from scipy.special import expit
 
 from forgetting_bench.errors import ConfigError
-from forgetting_bench.testbeds.apple_retrieval import (
+from forgetting_bench.testbeds.apple.env import (
     ENV_ID,
     LEFT,
     RIGHT,
@@ -139,7 +139,7 @@ def test_importing_twice_does_not_register_twice() -> None:
     # gymnasium warns when an id is registered again, and -W error turns that into a failure.
     code = (
         "import importlib, gymnasium\n"
-        "import forgetting_bench.testbeds.apple_retrieval as m\n"
+        "import forgetting_bench.testbeds.apple.env as m\n"
         "importlib.reload(m)\n"
         "assert m.ENV_ID in gymnasium.registry\n"
     )

@@ -15,8 +15,8 @@ from gymnasium.utils.env_checker import check_env
 
 from forgetting_bench.errors import ConfigError, UnknownNameError
 from forgetting_bench.testbeds import robotic_sequence_id
-from forgetting_bench.testbeds.check import check_sequence
-from forgetting_bench.testbeds.metaworld_stages import (
+from forgetting_bench.testbeds.robotic.check import check_sequence
+from forgetting_bench.testbeds.robotic.metaworld_stages import (
     GOAL,
     METAWORLD_OBS_DIM,
     METAWORLD_V3_TASKS,
@@ -24,11 +24,11 @@ from forgetting_bench.testbeds.metaworld_stages import (
     ScriptedExpert,
     StageOptions,
 )
-from forgetting_bench.testbeds.robotic_sequence import (
+from forgetting_bench.testbeds.robotic.env import (
     SequenceExpert,
     make_robotic_sequence,
 )
-from forgetting_bench.testbeds.sequences import (
+from forgetting_bench.testbeds.robotic.sequences import (
     TaskSequence,
     load_sequence,
     shipped_sequences,

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from forgetting_bench.errors import ConfigError, UnknownNameError
-from forgetting_bench.testbeds.sequences import (
+from forgetting_bench.testbeds.robotic.sequences import (
     TaskSequence,
     load_sequence,
     parse_sequence,

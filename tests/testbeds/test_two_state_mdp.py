@@ -11,7 +11,7 @@ import torch
 
 from forgetting_bench.config import from_mapping
 from forgetting_bench.errors import ConfigError, UnknownNameError
-from forgetting_bench.testbeds.two_state_mdp import (
+from forgetting_bench.testbeds.mdp.two_state_mdp import (
     SCENARIOS,
     MDPConfig,
     Scenario,

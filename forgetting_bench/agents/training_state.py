@@ -1,19 +1,19 @@
-"""Training checkpoints of an SB3 off-policy agent: what ``learn`` needs to go on as if never
-stopped.
+"""Training checkpoints of an SB3 agent: what ``learn`` needs to go on as if never stopped.
 
 A checkpoint directory holds
 
 - ``model.zip``: SB3's save — weights, target networks, the optimisers' state, the entropy
   coefficient and its optimiser, ``num_timesteps`` and ``_n_updates``, and the regularisers'
   retained state (:mod:`forgetting_bench.agents.regularised`);
-- ``replay_buffer.pkl``: the replay buffer, protected part (episodic memory) included;
+- ``replay_buffer.pkl``: an off-policy agent's replay buffer, protected part (episodic memory)
+  included (an on-policy agent's rollout buffer is refilled by every rollout: not kept);
 - ``rng.pt``: the random generators training draws from — torch's, numpy's and Python's global
   ones (SB3 samples batches from numpy's, actions from torch's) and the agent's action space's
   (random actions before ``learning_starts``).
 
 The environment is not part of it: a resumed ``learn`` starts a new episode, so a caller that
 wants a resumed run to equal an uninterrupted one starts a seeded episode at every checkpoint
-boundary in both (as :func:`forgetting_bench.experiment.robotic.run_robotic` does).
+boundary in both (as :func:`forgetting_bench.testbeds.robotic.run.run_robotic` does).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from forgetting_bench.errors import CheckpointError, CheckpointNotFoundError
@@ -34,10 +35,11 @@ from forgetting_bench.regularisers.base import Regulariser
 MODEL, BUFFER, RNG = "model.zip", "replay_buffer.pkl", "rng.pt"
 
 
-def save_training_state(model: OffPolicyAlgorithm, directory: Path) -> None:
+def save_training_state(model: BaseAlgorithm, directory: Path) -> None:
     """Write ``model``'s full training state into the (existing) ``directory``."""
     model.save(directory / MODEL)
-    model.save_replay_buffer(directory / BUFFER)
+    if isinstance(model, OffPolicyAlgorithm):
+        model.save_replay_buffer(directory / BUFFER)
     rng = {
         "torch": torch.get_rng_state(),
         "numpy": np.random.get_state(),
@@ -48,12 +50,12 @@ def save_training_state(model: OffPolicyAlgorithm, directory: Path) -> None:
 
 
 def load_training_state(
-    cls: type[OffPolicyAlgorithm],
+    cls: type[BaseAlgorithm],
     directory: Path,
     env: Any,
     regularisers: Sequence[Regulariser] = (),
     **kwargs: Any,
-) -> OffPolicyAlgorithm:
+) -> BaseAlgorithm:
     """The agent saved by :func:`save_training_state`, with its buffer and generators restored.
 
     ``regularisers`` are built again by the caller (they are configuration) and receive their
@@ -64,7 +66,8 @@ def load_training_state(
     """
     model = cls.load(directory / MODEL, env=env, regularisers=list(regularisers), **kwargs)
     try:
-        model.load_replay_buffer(directory / BUFFER)
+        if isinstance(model, OffPolicyAlgorithm):
+            model.load_replay_buffer(directory / BUFFER)
         rng = torch.load(directory / RNG, weights_only=False)
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])

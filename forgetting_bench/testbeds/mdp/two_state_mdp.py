@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike
 
 from forgetting_bench.config import require
 from forgetting_bench.errors import UnknownNameError
-from forgetting_bench.experiment.result import RunResult
+from forgetting_bench.runs.result import RunResult
 
 T = TypeVar("T", float, np.ndarray, torch.Tensor)
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 from scipy.special import expit
 
-from forgetting_bench.agents.reinforce import (
+from forgetting_bench.testbeds.apple.reinforce import (
     METRIC_COLUMNS,
     AppleConfig,
     EpisodeBatch,

@@ -3,7 +3,7 @@
 The dynamics are written once, in :func:`apple_step`, a pure vectorised numpy function. The
 gymnasium environment :class:`AppleRetrievalEnv`, the exact evaluation
 :func:`outcome_probabilities` and the vectorised REINFORCE agent
-(:mod:`forgetting_bench.agents.reinforce`) are all built on it.
+(:mod:`forgetting_bench.testbeds.apple.reinforce`) are all built on it.
 
 Importing this module registers the environment as ``forgetting_bench/AppleRetrieval-v0``.
 """
@@ -278,7 +278,3 @@ def outcome_probabilities(
         "full_success": np.clip(success[1], 0.0, 1.0),
         "reach_phase2": np.clip(reached[1], 0.0, 1.0),
     }
-
-
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point=f"{__name__}:AppleRetrievalEnv")

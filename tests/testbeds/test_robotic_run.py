@@ -12,33 +12,40 @@ import pandas as pd
 import pytest
 import torch
 
-from forgetting_bench.agents.pretrained import pretrain
-from forgetting_bench.experiment import robotic
+from forgetting_bench.testbeds.robotic.pretrained import pretrain
+from forgetting_bench.testbeds.robotic import run as robotic
 from forgetting_bench.experiment.executor import run_cells
 from forgetting_bench.experiment.matrix import load_matrix, parse_matrix
-from forgetting_bench.experiment.robotic import (
-    METHODS,
+from forgetting_bench import registry
+from forgetting_bench.agents.families import SAC_FAMILY
+from forgetting_bench.methods import MethodConfig
+from forgetting_bench.testbeds.robotic.run import (
     Probes,
     RoboticConfig,
     _cka,
-    _regularisers,
-    _sac_settings,
+    _settings,
     _start_finetuning,
     cache_dir,
     evaluation_seeds,
     run_robotic,
     success_row,
 )
-from forgetting_bench.experiment.rundir import RunDirectory
-from forgetting_bench.regularisers import REGULARISERS
-from forgetting_bench.testbeds.robotic_sequence import SequenceExpert, make_robotic_sequence
-from forgetting_bench.testbeds.sequences import load_sequence
+from forgetting_bench.runs.rundir import RunDirectory
+from forgetting_bench.testbeds.robotic.env import SequenceExpert, make_robotic_sequence
+from forgetting_bench.testbeds.robotic.sequences import load_sequence
 
 TINY = dict(
     sequence="drawer-pick", steps=300, eval_every=150, eval_episodes=1, width=16, depth=1,
     pretrain_episodes=2, pretrain_epochs=2, learning_starts=100, buffer_size=1_000,
-    probe_states=64, memory=50,
+    probe_states=64,
 )  # fmt: skip
+
+
+def method(name: str, **params: object) -> MethodConfig:
+    """Method ``name`` as a matrix cell gets it (BC's and EM's memory small, as TINY's)."""
+    if name in ("bc", "em"):
+        params.setdefault("memory_size", 50)
+    return registry.methods[name].configure(name, params)
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +64,7 @@ def _use_cache(cache: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_a_finetuning_run_records_success_per_stage_and_the_probes(cache: Path) -> None:
     assert cache_dir() == cache
-    result = run_robotic(RoboticConfig(**TINY), seed=0, method="finetune")
+    result = run_robotic(RoboticConfig(**TINY), seed=0, method=method("finetune"))
     metrics = result.metrics
     assert metrics["step"].tolist() == [0, 150, 300]
     success = ["success", "all_solved", "stage0", "stage1"]
@@ -116,10 +123,11 @@ def started(cache: Path):
     return config, artefact, env
 
 
-def _load(started, method: str = "finetune"):
+def _load(started, name: str = "finetune"):
     config, artefact, env = started
-    model = artefact.load(env, **_sac_settings(config, 0, method))
-    return model, copy.deepcopy(model.policy), artefact.transitions()
+    settings = _settings(SAC_FAMILY, config, 0, method(name))
+    model = SAC_FAMILY.load(artefact.model_path, env, **settings)
+    return model, copy.deepcopy(model.policy), artefact.transitions(), settings
 
 
 def _heads(network) -> dict[str, torch.Tensor]:
@@ -133,10 +141,10 @@ def _heads(network) -> dict[str, torch.Tensor]:
 @pytest.mark.parametrize("reset", ["actor+critic", "actor"])
 def test_bc_captures_pi_pre_before_the_last_layer_is_reset(started, reset: str) -> None:
     config, _, _ = started
-    model, prior, retained = _load(started)
+    model, prior, retained, settings = _load(started)
     config = dataclasses.replace(config, reset_last_layer=reset)
     critic_heads = _heads(model.critic)
-    model = _start_finetuning(model, "bc", config, retained)
+    model = _start_finetuning(SAC_FAMILY, model, method("bc"), config, retained, settings)
     (bc,) = model.regularisers
     stored = bc.memory.rows
     with torch.no_grad():
@@ -161,7 +169,7 @@ def test_output_cka_of_a_head_ignores_the_heads_it_does_not_use(started) -> None
     """Changing only stage 0's heads (drawer-open's, never used on the pick-place probe states)
     leaves the pick-place heads' CKA and every trunk layer's at 1."""
     config, _, env = started
-    model, prior, retained = _load(started)
+    model, prior, retained, _ = _load(started)
     probes = Probes.sample(retained, config.probe_states, 0, env.one_hot_slice)
     assert set(probes.stages.tolist()) == {1}
     out = model.actor.heads.out_dim
@@ -169,20 +177,24 @@ def test_output_cka_of_a_head_ignores_the_heads_it_does_not_use(started) -> None
         model.actor.heads.linear.weight[:out].normal_()  # head 0's rows only
         for q in model.critic.q_networks:
             q.heads.linear.weight[:1].normal_()
-    row = _cka(prior, model, probes, known=[1])
+    row = _cka(SAC_FAMILY, prior, model.policy, probes, known=[1])
     assert row and all(value == pytest.approx(1.0) for value in row.values()), row
 
 
-def test_regularisers_come_from_the_one_registry_with_the_config_s_options() -> None:
-    config = RoboticConfig(**{**TINY, "coef": 3.0, "memory": 40})
-    for method, cls in REGULARISERS.items():
-        if method not in METHODS:
+def test_a_method_s_parameters_reach_its_regularisers_from_the_registry() -> None:
+    for name, spec in registry.methods.items():
+        if len(spec.regularisers) != 1:
             continue
-        (reg,) = _regularisers(method, config)
-        assert type(reg) is cls and reg.coef == 3.0
-    (bc,) = _regularisers("bc", config)
-    assert bc.memory.capacity == 40
-    assert _regularisers("finetune", config) == [] and _regularisers("em", config) == []
+        (reg,) = method(name, coef=3.0).regularisers()
+        assert type(reg) is registry.regularisers[name] and reg.coef == 3.0
+    (bc,) = method("bc", memory_size=40, batch_size=8).regularisers()
+    assert bc.memory.capacity == 40 and bc.memory.batch_size == 8
+    (kl,) = method("kl", mode="vpt", decay=0.99, floor=0.1).regularisers()
+    assert (kl.mode, kl.decay, kl.floor) == ("vpt", 0.99, 0.1) and kl.replaces_entropy
+    assert [r.target for r in method("l2", critic_coef=0.5).regularisers()] == ["actor", "critic"]
+    assert method("l2").regularisers()[0].target == "actor" and len(method("l2").regularisers()) == 1
+    assert method("finetune").regularisers() == [] and method("em").regularisers() == []
+    assert method("em", memory_size=7).memory_size == 7 and method("finetune").memory_size is None
 
 
 def test_robotic_cells_record_the_resolved_sequence() -> None:
@@ -213,7 +225,7 @@ def test_results_do_not_depend_on_the_callers_thread_count(
     runs = []
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        runs.append(run_robotic(config, seed=0, method="finetune").metrics)
+        runs.append(run_robotic(config, seed=0, method=method("finetune")).metrics)
         assert torch.get_num_threads() == threads  # restored
     assert set(seen) == {config.threads}
     pd.testing.assert_frame_equal(*runs, check_exact=True)
@@ -224,11 +236,11 @@ def test_a_damaged_checkpoint_is_skipped_for_the_previous_one(
     cache: Path, tmp_path: Path, capfd: pytest.CaptureFixture
 ) -> None:
     config = RoboticConfig(**{**TINY, "steps": 300, "eval_every": 100})
-    reference = run_robotic(config, seed=0, method="bc", work_dir=tmp_path)
+    reference = run_robotic(config, seed=0, method=method("bc"), work_dir=tmp_path)
     newest = tmp_path / "checkpoints" / "200"
     model = newest / "model.zip"
     model.write_bytes(model.read_bytes()[:100])  # torn
-    resumed = run_robotic(config, seed=0, method="bc", work_dir=tmp_path)
+    resumed = run_robotic(config, seed=0, method=method("bc"), work_dir=tmp_path)
     assert "checkpoints/200 is damaged (model.zip: 100 bytes" in capfd.readouterr().err
     pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
 
@@ -236,14 +248,14 @@ def test_a_damaged_checkpoint_is_skipped_for_the_previous_one(
 @pytest.mark.slow
 def test_methods_share_the_pretrained_model_and_differ_in_training(cache: Path) -> None:
     config = RoboticConfig(**TINY)
-    finetune = run_robotic(config, 0, "finetune").metrics
-    again = run_robotic(config, 0, "finetune").metrics
+    finetune = run_robotic(config, 0, method("finetune")).metrics
+    again = run_robotic(config, 0, method("finetune")).metrics
     np.testing.assert_allclose(again["kl_prior"], finetune["kl_prior"])  # same seed, same run
-    bc = run_robotic(config, 0, "bc").metrics
+    bc = run_robotic(config, 0, method("bc")).metrics
     assert bc.iloc[-1]["kl_prior"] < finetune.iloc[-1]["kl_prior"]  # BC holds the policy back
-    em = run_robotic(config, 0, "em").metrics
+    em = run_robotic(config, 0, method("em")).metrics
     assert not np.allclose(em["kl_prior"], finetune["kl_prior"])
-    scratch = run_robotic(config, 0, "scratch").metrics
+    scratch = run_robotic(config, 0, method("scratch")).metrics
     assert scratch.iloc[0]["kl_prior"] > 0  # a fresh network is not the pre-trained one
     assert len(_artefacts(cache)) == 1
 
@@ -263,7 +275,7 @@ def test_robotic_cells_run_from_a_matrix(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_the_report_compares_methods_and_moves_with_its_directory(tmp_path: Path) -> None:
-    from forgetting_bench.experiment.rundir import record_matrix
+    from forgetting_bench.runs.rundir import record_matrix
     from forgetting_bench.report.build import build_report
 
     params = ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in TINY.items())

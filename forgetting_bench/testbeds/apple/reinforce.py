@@ -4,7 +4,7 @@ The policy is ``π(right | o) = σ(w·o + b)`` (FPC App. A.1). Its parameters fo
 seeds are one torch tensor ``params[seed, (w, b)]`` of shape ``(S, 2)``, trained together: the
 seeds' losses are summed and the optimizers (SGD, Adam) act elementwise, so a batched run is
 exactly a set of separate runs, only faster. Episodes are simulated with
-:func:`~forgetting_bench.testbeds.apple_retrieval.apple_step`, vectorised over seeds and the
+:func:`~forgetting_bench.testbeds.apple.env.apple_step`, vectorised over seeds and the
 episodes of one update.
 
 Protocol (:func:`train_apple`): pre-train on phase 2 only, then fine-tune the same ``(w, b)`` on
@@ -25,10 +25,10 @@ from numpy.typing import NDArray
 from scipy.special import expit
 
 from forgetting_bench.config import require
-from forgetting_bench.experiment.result import RunResult
 from forgetting_bench.metrics.bootstrap import bootstrap_ci
 from forgetting_bench.metrics.forgetting import forgetting
-from forgetting_bench.testbeds.apple_retrieval import (
+from forgetting_bench.runs.result import RunResult
+from forgetting_bench.testbeds.apple.env import (
     RIGHT,
     apple_observation,
     apple_step,

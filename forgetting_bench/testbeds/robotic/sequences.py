@@ -13,7 +13,7 @@ from pathlib import Path
 
 from forgetting_bench.data import data_dir
 from forgetting_bench.errors import ConfigError, UnknownNameError
-from forgetting_bench.testbeds.metaworld_stages import check_task
+from forgetting_bench.testbeds.robotic.metaworld_stages import check_task
 
 _KEYS = ("name", "version", "description", "stages", "pretrained")
 

@@ -10,6 +10,9 @@ the same pre-training reuses one model. Methods (SPEC §1.3, issue 4):
   stage's success reaches ``target_success`` or ``sac_steps`` run out;
 - ``bc+sac``: BC, then SAC from it (which also trains the critic).
 
+The agent is the config's family (``agent``): ``sac`` (the CW multi-head network, every method
+above) or ``ppo`` (SB3's MLP actor-critic, ``bc`` only: its value network stays random).
+
 The key (:meth:`PretrainConfig.key`) hashes what shapes the artefact
 (:meth:`PretrainConfig.key_inputs`): the config, the sequence it names as loaded now (stages,
 pre-trained stages, version), a fingerprint of the code in :data:`CODE` and the versions of
@@ -23,7 +26,7 @@ The cache directory::
 
     <key>/                  one artefact, renamed into place whole
       config.json           the PretrainConfig
-      model.zip             the agent (SB3 zip of RegularisedSAC)
+      model.zip             the agent (SB3 zip of RegularisedSAC or RegularisedPPO)
       transitions.npz       states of the pre-trained stages visited by the pre-trained policy,
                             with the expert's labels: what BC, EWC and episodic memory retain
       summary.json          per-stage success, SAC steps, BC loss, wall time, and the key with
@@ -52,22 +55,24 @@ from typing import Any, Literal
 
 import numpy as np
 
+from forgetting_bench import registry
+from forgetting_bench.agents.families import SACFamily
 from forgetting_bench.agents.networks import CWSACPolicy
-from forgetting_bench.agents.pretraining import (
+from forgetting_bench.agents.regularised import RegularisedAlgorithm
+from forgetting_bench.config import require
+from forgetting_bench.errors import CheckpointError
+from forgetting_bench.provenance import code_fingerprint
+from forgetting_bench.seeding import derive_seed
+from forgetting_bench.storage import atomic_write_json, damage, file_lock, seal
+from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
+from forgetting_bench.testbeds.robotic.pretraining import (
     Transitions,
     behavioural_cloning,
     collect_expert_data,
     collect_transitions,
     stage_success,
 )
-from forgetting_bench.agents.sac import RegularisedSAC
-from forgetting_bench.config import require
-from forgetting_bench.errors import CheckpointError
-from forgetting_bench.provenance import code_fingerprint
-from forgetting_bench.seeding import derive_seed
-from forgetting_bench.storage import atomic_write_json, damage, file_lock, seal
-from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
-from forgetting_bench.testbeds.sequences import load_sequence
+from forgetting_bench.testbeds.robotic.sequences import load_sequence
 from forgetting_bench.testbeds.stitched import StitchedEnv
 
 CODE = ("agents", "testbeds", "regularisers/base.py", "seeding.py")
@@ -84,7 +89,8 @@ SEED_PURPOSES = {
     "pretrain/expert-episodes": "the reset seed of each noisy-expert episode BC learns from",
     "pretrain/expert-noise": "the generator of those episodes' action noise",
     "pretrain/bc-batches": "the order of BC's minibatches",
-    "pretrain/sac": "SAC's seed (networks, exploration, the training env), reduced to 32 bits",
+    "pretrain/sac": "the agent's seed (networks, exploration, the training env), reduced to 32 "
+    "bits (named for SAC, the first agent: renaming it would change the numbers)",
     "pretrain/evaluation": "the reset seed of each evaluation episode (fresh at every evaluation)",
     "pretrain/retained-episodes": "the reset seed of each episode whose transitions are kept",
 }
@@ -101,6 +107,8 @@ class PretrainConfig:
 
     sequence: str = "main"
     """The sequence whose ``pretrained`` stages are learnt (one-hot of the whole sequence)."""
+    agent: str = "sac"
+    """The agent family: ``sac`` (the CW network) or ``ppo`` (SB3's MLP actor-critic)."""
     method: Literal["bc", "sac", "bc+sac"] = "bc"
     """BC from the scripted experts, SAC, or BC then SAC."""
     width: int = 256
@@ -131,6 +139,11 @@ class PretrainConfig:
         require(
             self.method in ("bc", "sac", "bc+sac"),
             f"invalid method={self.method!r}; valid: bc, sac, bc+sac",
+        )
+        require(
+            self.method == "bc" or isinstance(registry.families[self.agent], SACFamily),
+            f"invalid pretrain method={self.method!r} for agent {self.agent!r}; valid: bc (SAC "
+            "pre-training needs a SAC agent)",
         )
         counts = ("width", "depth", "expert_episodes", "bc_epochs", "eval_every", "eval_episodes")
         for name in (*counts, "retained_episodes"):
@@ -192,33 +205,36 @@ class Pretrained:
     def transitions(self) -> Transitions:
         return Transitions.load(self.path / "transitions.npz")
 
-    def load(self, env: StitchedEnv, **kwargs: object) -> RegularisedSAC:
+    @property
+    def model_path(self) -> Path:
+        return self.path / "model.zip"
+
+    def load(self, env: StitchedEnv, **kwargs: object) -> RegularisedAlgorithm:
         """The pre-trained agent, on ``env`` (a stitched env of the whole sequence, usually)."""
-        return RegularisedSAC.load(self.path / "model.zip", env=env, **kwargs)
+        return registry.families[self.config.agent].load(self.model_path, env, **kwargs)
 
 
-def _new_agent(config: PretrainConfig, env: StitchedEnv) -> RegularisedSAC:
-    # SPEC §3.1's SAC.
-    return RegularisedSAC(
-        CWSACPolicy,
-        env,
-        learning_rate=1e-3,
-        batch_size=128,
-        buffer_size=100_000,
-        learning_starts=1_000,
-        # SB3 hands its seed to np.random.seed, which takes 32 bits.
-        seed=config.seeds("pretrain/sac", 1)[0] % 2**32,
-        device="cpu",
-        policy_kwargs=dict(
-            one_hot_start=env.one_hot_slice.start,
-            n_heads=env.one_hot_size,
-            width=config.width,
-            depth=config.depth,
-        ),
+def _new_agent(config: PretrainConfig, env: StitchedEnv) -> RegularisedAlgorithm:
+    """A fresh agent of the config's family, with its hyperparameters (SPEC §3.1 for SAC)."""
+    family = registry.families[config.agent]
+    # SB3 hands its seed to np.random.seed, which takes 32 bits.
+    seed = config.seeds("pretrain/sac", 1)[0] % 2**32
+    if isinstance(family, SACFamily):
+        cw = dict(one_hot_start=env.one_hot_slice.start, n_heads=env.one_hot_size,
+                  width=config.width, depth=config.depth)  # fmt: skip
+        return family.new(CWSACPolicy, env, seed, policy_kwargs=cw)
+    layers = [config.width] * config.depth
+    return family.new(
+        "MlpPolicy", env, seed, policy_kwargs=dict(net_arch=dict(pi=layers, vf=layers))
     )
 
 
-def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedSAC, dict]:
+def _policy(model: RegularisedAlgorithm) -> Any:
+    """What BC fits and the evaluation plays: SAC's actor, or PPO's whole policy."""
+    return model.actor if hasattr(model, "actor") else model.policy
+
+
+def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedAlgorithm, dict]:
     model = _new_agent(config, env)
     summary: dict = {"sac_steps": 0}
     if "bc" in config.method:
@@ -229,7 +245,7 @@ def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedSAC, di
             noise_seed=config.seeds("pretrain/expert-noise", 1)[0],
         )
         summary["bc_final_loss"] = behavioural_cloning(
-            model.actor, data, config.bc_epochs, seed=config.seeds("pretrain/bc-batches", 1)[0]
+            _policy(model), data, config.bc_epochs, seed=config.seeds("pretrain/bc-batches", 1)[0]
         )[-1]
     # Evaluation has its own env: training's keeps its current episode between learn() calls.
     eval_env = make_robotic_sequence(config.sequence, stages="pretrained")
@@ -239,7 +255,7 @@ def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedSAC, di
         nonlocal evaluations
         first, evaluations = evaluations * config.eval_episodes, evaluations + 1
         seeds = config.seeds("pretrain/evaluation", config.eval_episodes, first)
-        return stage_success(model.actor, eval_env, seeds)
+        return stage_success(_policy(model), eval_env, seeds)
 
     success = evaluate()
     if "sac" in config.method:

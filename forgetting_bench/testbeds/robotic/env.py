@@ -13,8 +13,12 @@ from typing import Literal
 import numpy as np
 
 from forgetting_bench.config import require
-from forgetting_bench.testbeds.metaworld_stages import MetaWorldStage, ScriptedExpert, StageOptions
-from forgetting_bench.testbeds.sequences import TaskSequence, load_sequence
+from forgetting_bench.testbeds.robotic.metaworld_stages import (
+    MetaWorldStage,
+    ScriptedExpert,
+    StageOptions,
+)
+from forgetting_bench.testbeds.robotic.sequences import TaskSequence, load_sequence
 from forgetting_bench.testbeds.stitched import StitchedEnv, StitchOptions
 
 

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from forgetting_bench.agents import pretrained
-from forgetting_bench.agents.pretrained import PretrainConfig, open_pretrained, pretrain
+from forgetting_bench.testbeds.robotic import pretrained
+from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, open_pretrained, pretrain
 from forgetting_bench.errors import CheckpointError
-from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
-from forgetting_bench.testbeds.sequences import load_sequence
+from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
+from forgetting_bench.testbeds.robotic.sequences import load_sequence
 
 BC = PretrainConfig(
     sequence="drawer-pick", method="bc", width=16, depth=1, expert_episodes=2, bc_epochs=2,

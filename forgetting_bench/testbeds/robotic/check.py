@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from gymnasium.utils.env_checker import check_env
 
-from forgetting_bench.testbeds.robotic_sequence import SequenceExpert, make_robotic_sequence
-from forgetting_bench.testbeds.sequences import load_sequence
+from forgetting_bench.testbeds.robotic.env import SequenceExpert, make_robotic_sequence
+from forgetting_bench.testbeds.robotic.sequences import load_sequence
 from forgetting_bench.testbeds.stitched import StitchedEnv
 
 

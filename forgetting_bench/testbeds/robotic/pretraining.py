@@ -20,14 +20,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from stable_baselines3.common.policies import ActorCriticPolicy
 from torch.nn import functional as F
 
 from forgetting_bench.agents.networks import MultiHeadActor
 from forgetting_bench.errors import CheckpointError
 from forgetting_bench.regularisers.base import PretrainData
+from forgetting_bench.regularisers.functional import SB3PolicyPath
 from forgetting_bench.storage import atomic_write_arrays
-from forgetting_bench.testbeds.check import run_episode
-from forgetting_bench.testbeds.robotic_sequence import SequenceExpert
+from forgetting_bench.testbeds.robotic.check import run_episode
+from forgetting_bench.testbeds.robotic.env import SequenceExpert
 from forgetting_bench.testbeds.stitched import StitchedEnv
 
 
@@ -126,33 +128,48 @@ def collect_expert_data(
     return collect_transitions(env, noisy, seeds)
 
 
+Policy = MultiHeadActor | ActorCriticPolicy
+"""What BC fits: SAC's CW actor (a squashed Gaussian) or PPO's policy (a Gaussian)."""
+
+
+def _action_and_spread(policy: Policy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mean action in ``[-1, 1]`` space (``tanh`` of SAC's pre-tanh mean, PPO's mean) and the
+    log-std, computed with the trunk held fixed (through a shared trunk the spread's fit would
+    fight the regression; PPO's log-std is a parameter of its own)."""
+    if isinstance(policy, ActorCriticPolicy):
+        mean, log_std = SB3PolicyPath(policy)(obs)
+        return mean, log_std
+    latent, one_hot = policy.latent(obs)
+    mean, _ = policy.dist_params_from_latent(latent, one_hot)
+    _, log_std = policy.dist_params_from_latent(latent.detach(), one_hot)
+    return torch.tanh(mean), log_std
+
+
 def behavioural_cloning(
-    actor: MultiHeadActor,
+    policy: Policy,
     data: Transitions,
     epochs: int = 100,
     batch_size: int = 256,
     lr: float = 3e-4,
     seed: int = 0,
 ) -> list[float]:
-    """Fit ``actor`` (in place) to ``data``; return the mean regression loss of each epoch."""
+    """Fit ``policy`` (in place) to ``data``: a regression of its mean action on the expert's,
+    with its log-std fitted as a Gaussian NLL of the residual; return the mean regression loss
+    of each epoch. A PPO policy's value network is left as it is."""
     generator = torch.Generator().manual_seed(seed)
-    obs = torch.as_tensor(data.observations, device=actor.device)
-    target = torch.as_tensor(data.expert_actions, device=actor.device)
-    optimizer = torch.optim.Adam(actor.parameters(), lr=lr)
-    actor.set_training_mode(True)
+    obs = torch.as_tensor(data.observations, device=policy.device)
+    target = torch.as_tensor(data.expert_actions, device=policy.device)
+    fitted = SB3PolicyPath(policy) if isinstance(policy, ActorCriticPolicy) else policy
+    optimizer = torch.optim.Adam(fitted.parameters(), lr=lr)
+    policy.set_training_mode(True)
     history = []
     for _ in range(epochs):
         order = torch.randperm(len(obs), generator=generator)
         losses = []
         for start in range(0, len(obs), batch_size):
             idx = order[start : start + batch_size]
-            latent, one_hot = actor.latent(obs[idx])
-            mean, _ = actor.dist_params_from_latent(latent, one_hot)
-            action = torch.tanh(mean)
+            action, log_std = _action_and_spread(policy, obs[idx])
             regression = F.mse_loss(action, target[idx])
-            # The spread: a Gaussian NLL of the residual, with the mean and the trunk held fixed
-            # (through the shared trunk it would fight the regression).
-            _, log_std = actor.dist_params_from_latent(latent.detach(), one_hot)
             residual = (target[idx] - action.detach()).square()
             spread = (log_std + residual / (2 * torch.exp(2 * log_std))).mean()
             optimizer.zero_grad()
@@ -160,22 +177,24 @@ def behavioural_cloning(
             optimizer.step()
             losses.append(regression.item())
         history.append(float(np.mean(losses)))
-    actor.set_training_mode(False)
+    policy.set_training_mode(False)
     return history
 
 
 def stage_success(
-    actor: MultiHeadActor,
+    policy: Policy,
     env: StitchedEnv,
     seeds: Sequence[int],
     deterministic: bool = True,
 ) -> list[float]:
-    """Per-stage success of ``actor`` with each stage evaluated on its own (FPC's mode b): the
+    """Per-stage success of ``policy`` with each stage evaluated on its own (FPC's mode b): the
     fraction of the episodes solved, one episode per stage and seed of ``seeds``."""
 
     def act(obs: np.ndarray) -> np.ndarray:
+        if isinstance(policy, ActorCriticPolicy):
+            return policy.predict(obs, deterministic=deterministic)[0]
         with torch.no_grad():
-            return actor(torch.as_tensor(obs[None], dtype=torch.float32), deterministic)[0].numpy()
+            return policy(torch.as_tensor(obs[None], dtype=torch.float32), deterministic)[0].numpy()
 
     rates = []
     for k in range(len(env.stages)):

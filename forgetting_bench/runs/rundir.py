@@ -31,15 +31,10 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import functools
 import json
-import platform
 import shutil
-import subprocess
 import sys
 from collections.abc import Collection, Iterator, Mapping
-from datetime import UTC, datetime
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -47,8 +42,8 @@ import numpy as np
 import pandas as pd
 
 from forgetting_bench.errors import ForgettingBenchError, RunDirectoryError
-from forgetting_bench.experiment.result import RunResult
-from forgetting_bench.provenance import code_fingerprint
+from forgetting_bench.provenance import now, system_info
+from forgetting_bench.runs.result import RunResult
 from forgetting_bench.storage import (
     atomic_write_arrays,
     atomic_write_json,
@@ -70,7 +65,6 @@ CONFIG, RUN, METRICS, SUMMARY, ARRAYS, COMPLETE, ERROR = (
     "error.txt",
 )
 CHECKPOINTS, SB3_LOG, PROGRESS = "checkpoints", "sb3", "progress.json"
-_PACKAGES = ("forgetting-bench", "numpy", "scipy", "pandas", "torch", "gymnasium", "matplotlib")
 
 
 class CellLockedError(ForgettingBenchError):
@@ -80,54 +74,6 @@ class CellLockedError(ForgettingBenchError):
 def write_progress(run_dir: Path, **progress: Any) -> None:
     """Report a running cell's progress (``step``, ``steps``, latest numbers) to the driver."""
     atomic_write_json(Path(run_dir) / PROGRESS, {**progress, "at": now()})
-
-
-def now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
-
-
-def git_commit(path: Path) -> str | None:
-    """The commit of the git work tree holding ``path`` (``+dirty`` if modified), else None."""
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(path), "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(path), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return commit + ("+dirty" if dirty else "")
-
-
-@functools.cache
-def system_info() -> dict[str, Any]:
-    """Python, platform, versions of the packages that shape the numbers, the git commit and
-    the fingerprint of the package's code (:func:`~forgetting_bench.provenance.code_fingerprint`).
-
-    Taken once per process, at its first cell: a worker keeps the code it imported, so later
-    edits of the source tree must not be credited to its later cells. (Do not mutate.)"""
-    versions = {}
-    for name in _PACKAGES:
-        try:
-            versions[name] = version(name)
-        except PackageNotFoundError:
-            versions[name] = None
-    return {
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "packages": versions,
-        "git_commit": git_commit(Path(__file__).resolve().parent),
-        "code": code_fingerprint(),
-    }
 
 
 class RunDirectory:

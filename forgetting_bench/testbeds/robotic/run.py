@@ -1,17 +1,11 @@
 """One RoboticSequence fine-tuning run (FPC §3): a matrix cell of testbed ``robotic``.
 
-The pre-trained agent comes from the artefact cache (:mod:`forgetting_bench.agents.pretrained`,
-under ``$FORGETTING_BENCH_CACHE`` or ``~/.cache/forgetting-bench``), so every cell of a matrix
-that needs the same pre-training shares one. The method decides what fine-tuning adds:
-
-==========  ========================================================================
-finetune    the pre-trained agent, no regulariser (FT)
-scratch     a fresh agent (the forward-transfer baseline)
-l2 / ewc    L2 / EWC on the actor's shared trunk (λ: ``coef`` or FPC's 2 / 100)
-bc          behavioural cloning of π_pre on stored pre-training states (λ 1)
-em          episodic memory: pre-training transitions in a protected part of the buffer
-kl          kickstarting: KL(π_pre ‖ π_θ) on the online batch (λ 0.5)
-==========  ========================================================================
+The pre-trained agent comes from the artefact cache (:mod:`.pretrained`, under
+``$FORGETTING_BENCH_CACHE`` or ``~/.cache/forgetting-bench``), so every cell of a matrix that
+needs the same pre-training shares one. The agent family (``agent``: ``sac``, ``ppo``, any
+registered one; :mod:`forgetting_bench.agents.families`) builds, trains, checkpoints and probes
+the agent; the method (any of :data:`forgetting_bench.registry.methods`: FT, scratch, L2, EWC,
+BC, EM, KL, ...) decides what fine-tuning adds, with its parameters from the matrix.
 
 Every ``eval_every`` steps the run records, per evaluation point (``metrics.csv``), with the
 stochastic policy on ``eval_episodes`` episodes and the deterministic one on one more (the
@@ -47,51 +41,37 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
 import torch
 
-from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
-from forgetting_bench.agents.checkpoint import load_training_state, save_training_state
-from forgetting_bench.agents.finetuning import reset_last_layer
-from forgetting_bench.agents.pretrained import PretrainConfig, pretrain
-from forgetting_bench.agents.pretraining import Transitions
-from forgetting_bench.agents.sac import RegularisedSAC
+from forgetting_bench import registry
+from forgetting_bench.agents.families import AgentFamily
+from forgetting_bench.agents.regularised import RegularisedAlgorithm
+from forgetting_bench.agents.sb3_logging import make_logger, truncate_log
 from forgetting_bench.config import require
 from forgetting_bench.errors import CheckpointError
-from forgetting_bench.experiment.checkpoints import Checkpoints, make_logger, truncate_log
-from forgetting_bench.experiment.result import RunResult
-from forgetting_bench.experiment.rundir import CHECKPOINTS, SB3_LOG, write_progress
+from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.cka import linear_cka
 from forgetting_bench.metrics.forgetting import forgetting
-from forgetting_bench.metrics.probes import (
-    ACTIVATIONS,
-    cka_per_layer,
-    expert_log_likelihood,
-    kl_from_prior,
-)
-from forgetting_bench.regularisers import REGULARISERS
+from forgetting_bench.metrics.probes import ACTIVATIONS, cka_per_layer, kl_from_prior
+from forgetting_bench.regularisers.functional import sb3_dist_params
+from forgetting_bench.runs.checkpoints import Checkpoints
+from forgetting_bench.runs.result import RunResult
+from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_text
-from forgetting_bench.testbeds.check import run_episode
-from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
-from forgetting_bench.testbeds.sequences import TaskSequence, load_sequence
-
-METHODS = {
-    "finetune": "fine-tune the pre-trained agent, no regulariser (FT)",
-    "scratch": "a fresh agent (the forward-transfer baseline)",
-    "l2": "L2 towards the pre-trained actor's trunk",
-    "ewc": "EWC on the actor's trunk (diagonal Fisher of pi_pre)",
-    "bc": "behavioural cloning of pi_pre on stored pre-training states",
-    "em": "episodic memory: protected pre-training transitions in the replay buffer",
-    "kl": "kickstarting: KL(pi_pre || pi) on the online batch",
-}
-
+from forgetting_bench.testbeds.robotic.check import run_episode
+from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
+from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, pretrain
+from forgetting_bench.testbeds.robotic.pretraining import Transitions
+from forgetting_bench.testbeds.robotic.sequences import TaskSequence, load_sequence
 
 SCRATCH_IGNORES = frozenset({
-    "coef", "memory", "reset_last_layer",  # fine-tuning options of the retention methods
+    "reset_last_layer",  # a fine-tuning option of the pre-trained agent
+    "coef", "memory",  # what cells recorded as params before methods had their own
     "pretrain", "pretrain_episodes", "pretrain_epochs", "pretrain_sac_steps",  # probes only
     "probe_states",
 })  # fmt: skip
@@ -102,10 +82,14 @@ still chooses the probe states of a scratch run, not what it learns)."""
 
 @dataclass(frozen=True)
 class RoboticConfig:
-    """A fine-tuning run on a RoboticSequence: SAC with the CW network (FPC §3.1, App. B.1)."""
+    """A fine-tuning run on a RoboticSequence: SAC with the CW network (FPC §3.1, App. B.1), or
+    another agent family."""
 
     sequence: str = "main"
     """The sequence (``forgetting-bench list sequences``)."""
+    agent: str = "sac"
+    """The agent family (``forgetting-bench list``): ``sac`` (the CW network, FPC's agent) or
+    ``ppo`` (SB3's Gaussian MLP policy, BC pre-training only)."""
     steps: int = 100_000
     """Fine-tuning environment steps (FPC: about 2M)."""
     eval_every: int = 10_000
@@ -124,17 +108,16 @@ class RoboticConfig:
     """BC epochs."""
     pretrain_sac_steps: int = 200_000
     """The most SAC pre-training steps (``sac``, ``bc+sac``)."""
-    coef: float = -1.0
-    """The regulariser's coefficient; -1 uses FPC's default for the method."""
-    memory: int = 10_000
-    """BC's stored states, or EM's protected transitions."""
     reset_last_layer: Literal["none", "actor+critic", "actor"] = "none"
     """Re-initialise the output heads before fine-tuning, after the regularisers have captured
     π_pre (FPC Fig. 13 resets the policy's and the critics' last layer: ``actor+critic``)."""
     learning_starts: int = 1_000
-    """SAC steps of random actions before learning (also after loading the pre-trained agent)."""
+    """Off-policy steps of random actions before learning (also after loading π_pre)."""
     buffer_size: int = 100_000
-    """Replay buffer size (transitions)."""
+    """Replay buffer size (transitions; off-policy agents)."""
+    n_steps: int = 1_000
+    """Environment steps per rollout (on-policy agents: SB3's ``n_steps``); ``eval_every`` must
+    be a multiple, so that a checkpoint falls between two rollouts."""
     probe_states: int = 512
     """Pre-training states the probes (log-likelihood, KL, CKA) are computed on."""
     threads: int = 1
@@ -144,7 +127,7 @@ class RoboticConfig:
     def __post_init__(self) -> None:
         load_sequence(self.sequence)
         for name in ("steps", "eval_every", "eval_episodes", "width", "depth", "pretrain_episodes",
-                     "pretrain_epochs", "memory", "buffer_size",
+                     "pretrain_epochs", "buffer_size", "n_steps",
                      "probe_states", "threads"):  # fmt: skip
             require(
                 getattr(self, name) >= 1, f"invalid {name}={getattr(self, name)!r}; valid: >= 1"
@@ -153,9 +136,11 @@ class RoboticConfig:
             self.steps % self.eval_every == 0,
             f"invalid steps={self.steps}; valid: a multiple of eval_every={self.eval_every}",
         )
+        family = registry.families[self.agent]
         require(
-            self.coef == -1.0 or self.coef >= 0,
-            f"invalid coef={self.coef}; valid: >= 0, or -1 for the default",
+            family.off_policy or self.eval_every % self.n_steps == 0,
+            f"invalid eval_every={self.eval_every} for agent {self.agent!r}; valid: a multiple "
+            f"of n_steps={self.n_steps} (a rollout must end where an evaluation begins)",
         )
         require(
             self.learning_starts >= 0 and self.pretrain_sac_steps >= 0, "step counts must be >= 0"
@@ -163,7 +148,8 @@ class RoboticConfig:
 
     def pretrain_config(self, seed: int) -> PretrainConfig:
         return PretrainConfig(
-            sequence=self.sequence, method=self.pretrain, width=self.width, depth=self.depth,
+            sequence=self.sequence, agent=self.agent, method=self.pretrain, width=self.width,
+            depth=self.depth,
             expert_episodes=self.pretrain_episodes, bc_epochs=self.pretrain_epochs,
             sac_steps=self.pretrain_sac_steps, seed=seed,
         )  # fmt: skip
@@ -191,21 +177,15 @@ RESETS = {"none": (), "actor": ("actor",), "actor+critic": ("actor", "critic")}
 """``reset_last_layer`` -> the networks whose output layer is re-initialised."""
 
 
-def _regularisers(method: str, config: RoboticConfig) -> list:
-    """The method's regularisers (none for ``finetune``, ``scratch`` and ``em``), built from
-    :data:`~forgetting_bench.regularisers.REGULARISERS` with the config's coefficient."""
-    if method not in REGULARISERS:
-        return []
-    kwargs = {} if config.coef == -1.0 else {"coef": config.coef}
-    if method == "bc":
-        kwargs["memory_size"] = config.memory
-    return [REGULARISERS[method](**kwargs)]
+def check(config: RoboticConfig, method: MethodConfig) -> None:
+    """Refuse, when the matrix is read, a method the config's agent family cannot run."""
+    registry.families[config.agent].check(config.agent, method)
 
 
 def run_robotic(
-    config: RoboticConfig, seed: int, method: str, work_dir: Path | None = None
+    config: RoboticConfig, seed: int, method: MethodConfig, work_dir: Path | None = None
 ) -> RunResult:
-    """Fine-tune with ``method`` (one of :data:`METHODS`) and evaluate along the way.
+    """Fine-tune with ``method`` and evaluate along the way.
 
     With ``work_dir`` (the cell's run directory) the run also logs through SB3's logger into
     ``work_dir/sb3/``, reports ``work_dir/progress.json`` and checkpoints into
@@ -215,7 +195,7 @@ def run_robotic(
     from ``(seed, chunk)``, so a resumed run equals an uninterrupted one. The run uses
     ``config.threads`` torch threads (and restores the caller's count when it returns).
     """
-    require(method in METHODS, f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    check(config, method)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
@@ -224,19 +204,24 @@ def run_robotic(
         torch.set_num_threads(threads)
 
 
-def _run(config: RoboticConfig, seed: int, method: str, work_dir: Path | None) -> RunResult:
+def _run(
+    config: RoboticConfig, seed: int, method: MethodConfig, work_dir: Path | None
+) -> RunResult:
     torch.manual_seed(seed)
+    family = registry.families[config.agent]
     env = make_robotic_sequence(config.sequence)
     sequence = load_sequence(config.sequence)
     artefact = pretrain(config.pretrain_config(seed), cache_dir())
     retained = artefact.transitions()
-    # SB3 builds the (EM) replay buffer with these settings while loading.
-    pretrained = artefact.load(env, **_sac_settings(config, seed, method))
+    settings = _settings(family, config, seed, method)
+    # SB3 builds the (episodic-memory) replay buffer with these settings while loading.
+    pretrained = family.load(artefact.model_path, env, **settings)
     prior = copy.deepcopy(pretrained.policy)  # π_pre, before anything modifies it
     probes = Probes.sample(retained, config.probe_states, seed, env.one_hot_slice)
-    resumed = _resume(config, method, env, work_dir) if work_dir is not None else None
+    resumed = _resume(family, config, method, env, work_dir) if work_dir is not None else None
     if resumed is None:
-        model, record, first = _start_finetuning(pretrained, method, config, retained), Record(), 0
+        model = _start_finetuning(family, pretrained, method, config, retained, settings)
+        record, first = Record(), 0
         if work_dir is not None:
             shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
     else:
@@ -248,11 +233,10 @@ def _run(config: RoboticConfig, seed: int, method: str, work_dir: Path | None) -
     known = [k for k, stage in enumerate(env.stage_names) if stage in sequence.pretrained]
     for step in range(first, config.steps + 1, config.eval_every):
         if step > 0:
-            model.env.seed(derive_seed(seed, "training-episode", step // config.eval_every))
-            model._last_obs = None  # SB3 resets (with that seed) when learn() begins
+            chunk = derive_seed(seed, "training-episode", step // config.eval_every)
             # The first call starts fine-tuning's own step count (and learning_starts).
-            model.learn(config.eval_every, reset_num_timesteps=step == config.eval_every)
-        row, loglik = _evaluate(model, eval_env, prior, probes, config, seed, step, known)
+            family.learn(model, config.eval_every, chunk, first=step == config.eval_every)
+        row, loglik = _evaluate(family, model, eval_env, prior, probes, config, seed, step, known)
         record.add(row, loglik)
         if work_dir is None:
             continue
@@ -265,7 +249,7 @@ def _run(config: RoboticConfig, seed: int, method: str, work_dir: Path | None) -
                        pretrained=pretrained_success)  # fmt: skip
         if step < config.steps:
             with Checkpoints(work_dir / CHECKPOINTS).write(step) as directory:
-                save_training_state(model, directory)
+                family.save(model, directory)
                 record.save(directory)
     metrics = pd.DataFrame(record.rows)
     return RunResult(
@@ -275,9 +259,17 @@ def _run(config: RoboticConfig, seed: int, method: str, work_dir: Path | None) -
     )
 
 
+def _settings(
+    family: AgentFamily, config: RoboticConfig, seed: int, method: MethodConfig
+) -> dict[str, Any]:
+    """The agent's keyword arguments: the config's values of the family's options."""
+    options = {name: getattr(config, name) for name in family.options}
+    return family.settings(method, seed=seed, **options)
+
+
 def _resume(
-    config: RoboticConfig, method: str, env, work_dir: Path
-) -> tuple[RegularisedSAC, Record, int] | None:
+    family: AgentFamily, config: RoboticConfig, method: MethodConfig, env, work_dir: Path
+) -> tuple[RegularisedAlgorithm, Record, int] | None:
     """The agent, record and next step of the newest checkpoint in ``work_dir`` that is whole
     and loads; damaged or unloadable ones are discarded (saying so). None: start afresh."""
     checkpoints = Checkpoints(work_dir / CHECKPOINTS)
@@ -290,9 +282,7 @@ def _resume(
     while (latest := checkpoints.latest()) is not None:
         done, directory = latest
         try:
-            model = load_training_state(
-                RegularisedSAC, directory, env, _regularisers(method, config), device="cpu"
-            )
+            model = family.resume(directory, env, method)
             record = Record.load(directory)
         except (CheckpointError, OSError, ValueError, KeyError) as error:
             say(f"checkpoint {done} does not load ({error}); discarded")
@@ -351,45 +341,29 @@ class Probes:
         return cls(*(torch.as_tensor(a[keep]) for a in arrays), stages)
 
 
-def _sac_settings(config: RoboticConfig, seed: int, method: str) -> dict:
-    sac: dict = dict(
-        buffer_size=config.buffer_size, learning_starts=config.learning_starts, seed=seed
-    )
-    if method == "em":
-        sac |= dict(
-            replay_buffer_class=EpisodicMemoryBuffer,
-            replay_buffer_kwargs=dict(protected_size=min(config.memory, config.buffer_size - 1)),
-        )
-    return sac
-
-
 def _start_finetuning(
-    model: RegularisedSAC, method: str, config: RoboticConfig, retained: Transitions
-) -> RegularisedSAC:
-    """The agent fine-tuning starts from: the pre-trained one (or a fresh one for ``scratch``)
-    with memory filled, the method's regularisers started on π_pre, then (optionally) its heads
+    family: AgentFamily,
+    model: RegularisedAlgorithm,
+    method: MethodConfig,
+    config: RoboticConfig,
+    retained: Transitions,
+    settings: dict[str, Any],
+) -> RegularisedAlgorithm:
+    """The agent fine-tuning starts from: the pre-trained one (or a fresh one of the same
+    architecture, from scratch) with the method started on π_pre, then (optionally) its heads
     re-initialised."""
-    if method == "scratch":
-        model = RegularisedSAC(
-            type(model.policy), model.env, learning_rate=1e-3, batch_size=128, device="cpu",
-            policy_kwargs=model.policy_kwargs, **_sac_settings(config, model.seed, method),
-        )  # fmt: skip
-    model.regularisers = _regularisers(method, config)
-    if method == "em":
-        r = retained
-        model.replay_buffer.protect(
-            r.observations, r.next_observations, r.actions, r.rewards, r.terminals
+    reset = RESETS[config.reset_last_layer]
+    if method.from_scratch:
+        model = family.new(
+            type(model.policy), model.env, policy_kwargs=model.policy_kwargs, **settings
         )
-    # The regularisers capture π_pre (BC's targets, EWC's Fisher, KL's prior) before the reset
-    # changes it: what they retain is the pre-trained policy, not the re-initialised heads.
-    model.start_finetuning(retained.pretrain_data())
-    if method != "scratch":
-        reset_last_layer(model, RESETS[config.reset_last_layer])
-    return model
+        reset = ()
+    return family.start(model, method, retained.pretrain_data(), retained, reset)
 
 
 def _evaluate(
-    model: RegularisedSAC,
+    family: AgentFamily,
+    model: RegularisedAlgorithm,
     env,
     prior,
     probes: Probes,
@@ -400,7 +374,7 @@ def _evaluate(
 ) -> tuple[dict, np.ndarray]:
     """The metrics row at ``step`` and the log-likelihood of the expert's and of π_pre's action
     at every probe state, ``(2, n)``. ``known`` are the pre-trained stages (whose heads the CKA
-    probes)."""
+    probes); ``prior`` is π_pre's policy."""
 
     def policy(obs: np.ndarray, deterministic: bool) -> np.ndarray:
         return model.predict(obs, deterministic=deterministic)[0]
@@ -408,12 +382,14 @@ def _evaluate(
     row = {"step": step, **success_row(env, policy, evaluation_seeds(seed, config.eval_episodes))}
     obs = probes.observations
     loglik = np.stack([
-        expert_log_likelihood(model.actor, obs, probes.expert_actions),
-        expert_log_likelihood(model.actor, obs, probes.prior_actions),
+        family.log_likelihood(model.policy, obs, probes.expert_actions),
+        family.log_likelihood(model.policy, obs, probes.prior_actions),
     ])  # fmt: skip
     row["expert_loglik"], row["prior_loglik"] = map(float, loglik.mean(axis=1))
-    row["kl_prior"] = kl_from_prior(prior.actor, model.actor, obs)
-    row |= _cka(prior, model, probes, known)
+    row["kl_prior"] = kl_from_prior(
+        family.policy_network(prior), family.policy_network(model.policy), obs, sb3_dist_params
+    )
+    row |= _cka(family, prior, model.policy, probes, known)
     return row, loglik
 
 
@@ -451,42 +427,40 @@ def success_row(
 
 
 @torch.no_grad()
-def _cka(prior, model: RegularisedSAC, probes: Probes, known: list[int]) -> dict[str, float]:
+def _cka(family: AgentFamily, prior, policy, probes: Probes, known: list[int]) -> dict[str, float]:
     """Linear CKA against π_pre's networks (FPC App. B): the post-activation output of every
     trunk layer on all probe states (``cka/actor.layer<j>``, ``cka/critic.qf<i>.layer<j>``),
-    and each pre-trained stage's own head on its own states (``cka/actor.head<k>``: the head's
-    mean and log-std; ``cka/critic.qf<i>.head<k>``: its Q-value at π_pre's action)."""
+    and each pre-trained stage's own head on its own states, for multi-head networks
+    (``cka/actor.head<k>``: the head's mean and log-std; ``cka/critic.qf<i>.head<k>``: its
+    Q-value at π_pre's action)."""
     obs, actions = probes.observations, probes.prior_actions
     row = {}
-    for network, forward in (
-        ("actor", lambda net: net(obs, deterministic=True)),
-        ("critic", lambda net: net(obs, actions)),
-    ):
-        cka = cka_per_layer(getattr(prior, network), getattr(model, network), forward, ACTIVATIONS)
-        row |= {f"cka/{network}.{label}": value for label, value in _layer_labels(cka).items()}
+    for name, (reference, forward) in family.probes(prior).items():
+        current = family.probes(policy)[name][0]
+        cka = cka_per_layer(
+            reference, current, lambda net, f=forward: f(net, obs, actions), ACTIVATIONS
+        )
+        row |= {f"cka/{name}.{label}": value for label, value in _layer_labels(cka).items()}
     for k in known:
         mine = torch.as_tensor(probes.stages == k)
         if int(mine.sum()) < 2:
             continue
-        outputs = [torch.cat(net.get_action_dist_params(obs[mine])[:2], dim=1)
-                   for net in (prior.actor, model.actor)]  # fmt: skip
-        row[f"cka/actor.head{k}"] = linear_cka(*(o.numpy() for o in outputs))
-        pairs = zip(
-            *(net(obs[mine], actions[mine]) for net in (prior.critic, model.critic)), strict=True
-        )
-        for i, (reference, current) in enumerate(pairs):
-            row[f"cka/critic.qf{i}.head{k}"] = linear_cka(reference.numpy(), current.numpy())
+        reference = family.heads(prior, obs[mine], actions[mine])
+        current = family.heads(policy, obs[mine], actions[mine])
+        for name, output in reference.items():
+            row[f"cka/{name}.head{k}"] = linear_cka(output.numpy(), current[name].numpy())
     return row
 
 
 def _layer_labels(by_module: dict[str, float]) -> dict[str, float]:
-    """CW trunk activations by module name (``trunk.2``, ``qf0.trunk.4``, in forward order) ->
-    by layer (``layer1``, ``qf0.layer2``): the j-th activation of a trunk is layer j's output."""
+    """Activations by module name, in forward order (CW: ``trunk.2``, ``qf0.trunk.4``; SB3's
+    MLP: ``latent_net.1``) -> by layer (``layer1``, ``qf0.layer2``): the j-th activation of a
+    trunk (the module path less its last two parts names the network) is layer j's output."""
     labels, count = {}, {}
     for name, value in by_module.items():
-        trunk = name.rsplit(".", 1)[0]
-        count[trunk] = count.get(trunk, 0) + 1
-        labels[trunk.removesuffix("trunk") + f"layer{count[trunk]}"] = value
+        network = name.rsplit(".", 2)[0] if name.count(".") >= 2 else ""
+        count[network] = count.get(network, 0) + 1
+        labels[(f"{network}." if network else "") + f"layer{count[network]}"] = value
     return labels
 
 

@@ -1,0 +1,207 @@
+"""Methods as data: what fine-tuning does with the pre-trained agent (SPEC §2, FPC §3).
+
+A :class:`Method` declares whether the agent starts from π_pre or from scratch, which
+regularisers it adds (each with its parameters) and whether it keeps an episodic memory of
+pre-training transitions in the replay buffer. It holds no code: an agent family
+(:mod:`forgetting_bench.agents.families`) reads it and builds the agent. Every parameter of a
+method is settable from a matrix as ``params.<method>.<field>``; the parameters of a regulariser
+are the typed data arguments of its ``__init__`` (numbers, strings, booleans, ``Literal``
+choices), with the class's defaults (FPC Table 1's coefficients) and the docs of its ``Args``.
+
+The registry (:data:`forgetting_bench.registry.methods`) holds the methods below and, for every
+registered regulariser, the method of fine-tuning with it alone (:func:`method_of_regulariser`).
+"""
+
+from __future__ import annotations
+
+import inspect
+import re
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from forgetting_bench import registry
+from forgetting_bench.config import coerce
+from forgetting_bench.errors import ConfigError, UnknownNameError
+from forgetting_bench.regularisers.base import Regulariser
+
+DATA_TYPES = (int, float, str, bool)
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One parameter of a method, settable from a matrix."""
+
+    name: str
+    annotation: Any
+    """``int``, ``float``, ``str``, ``bool`` or a ``Literal[...]``."""
+    default: Any
+    doc: str = ""
+
+    @property
+    def type_name(self) -> str:
+        if typing.get_origin(self.annotation) is Literal:
+            return " | ".join(map(repr, typing.get_args(self.annotation)))
+        return self.annotation.__name__
+
+
+@dataclass(frozen=True)
+class Uses:
+    """A regulariser a method adds, and how the method's parameters map onto its arguments."""
+
+    regulariser: str
+    """Its name in :data:`forgetting_bench.registry.regularisers`."""
+    prefix: str = ""
+    """Its parameters' names in the method are ``prefix + argument`` (``critic_coef``)."""
+    fixed: Mapping[str, Any] = field(default_factory=dict)
+    """Arguments the method fixes (not settable): ``{"target": "critic"}``."""
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+    """The method's defaults where they differ from the class's."""
+
+    def parameters(self) -> list[Parameter]:
+        cls = registry.regularisers[self.regulariser]
+        docs = argument_docs(cls)
+        hints = typing.get_type_hints(cls.__init__)
+        found = []
+        for name, argument in inspect.signature(cls.__init__).parameters.items():
+            hint = hints.get(name)
+            if name == "self" or name in self.fixed or not _is_data(hint):
+                continue
+            if argument.default is inspect.Parameter.empty:
+                raise ConfigError(
+                    f"regulariser {self.regulariser!r}: argument {name!r} has no default; "
+                    "every data argument of a registered regulariser needs one"
+                )
+            default = self.defaults.get(name, argument.default)
+            found.append(Parameter(self.prefix + name, hint, default, docs.get(name, "")))
+        return found
+
+    def build(self, params: Mapping[str, Any]) -> Regulariser:
+        arguments = {p.name.removeprefix(self.prefix): params[p.name] for p in self.parameters()}
+        return registry.regularisers[self.regulariser](**arguments, **self.fixed)
+
+
+@dataclass(frozen=True)
+class Method:
+    """One way of fine-tuning (FPC's FT, scratch, the retention methods), declared as data."""
+
+    description: str
+    start: Literal["pretrained", "scratch"] = "pretrained"
+    """Fine-tuning starts from π_pre, or from a fresh agent (the forward-transfer baseline)."""
+    regularisers: tuple[Uses, ...] = ()
+    """What is added to the losses. One whose ``coef`` is 0 is left out (not built at all)."""
+    memory: int | None = None
+    """Episodic memory: the default number of pre-training transitions kept in a protected part
+    of the replay buffer (parameter ``memory_size``); None for none. Off-policy agents only."""
+
+    def parameters(self) -> dict[str, Parameter]:
+        """Every parameter, by name."""
+        found = [p for uses in self.regularisers for p in uses.parameters()]
+        if self.memory is not None:
+            found.append(Parameter("memory_size", int, self.memory, MEMORY_DOC))
+        by_name = {p.name: p for p in found}
+        assert len(by_name) == len(found), f"parameter names clash in {self}"
+        return by_name
+
+    def configure(self, name: str, values: Mapping[str, Any]) -> MethodConfig:
+        """The method with ``values`` for some of its parameters (the others at their
+        defaults), validated as a config is: an unknown name or a wrong type or range is a
+        :class:`ConfigError` naming it and what would be valid."""
+        parameters = self.parameters()
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"params of method {name!r} must be a table, got {values!r}")
+        for key in values:
+            if key not in parameters:
+                raise UnknownNameError(f"parameter of method {name!r}", key, list(parameters))
+        params = {
+            p.name: coerce(p.name, values[p.name], p.annotation) if p.name in values
+            else p.default
+            for p in parameters.values()
+        }  # fmt: skip
+        if self.memory is not None and params["memory_size"] < 1:
+            raise ConfigError(f"invalid memory_size={params['memory_size']}; valid: >= 1")
+        configured = MethodConfig(name, params)
+        try:
+            configured.regularisers()  # their own range checks, now rather than in a worker
+        except ConfigError as error:
+            raise ConfigError(f"method {name!r}: {error}") from None
+        return configured
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """A registered method with every parameter resolved: what a matrix cell runs."""
+
+    name: str
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def method(self) -> Method:
+        return registry.methods[self.name]
+
+    @property
+    def from_scratch(self) -> bool:
+        return self.method.start == "scratch"
+
+    @property
+    def memory_size(self) -> int | None:
+        """The protected transitions of episodic memory; None without it."""
+        return self.params["memory_size"] if self.method.memory is not None else None
+
+    def regularisers(self) -> list[Regulariser]:
+        """The method's regularisers, built afresh (those with ``coef`` 0 left out)."""
+        built = [uses.build(self.params) for uses in self.method.regularisers]
+        return [reg for reg in built if reg.coef != 0]
+
+
+MEMORY_DOC = (
+    "pre-training transitions kept in the protected part of the replay buffer (FPC: 10,000 of "
+    "100,000); at most buffer_size - 1"
+)
+
+FINETUNE = Method("fine-tune the pre-trained agent, no regulariser (FT)")
+SCRATCH = Method("a fresh agent (the forward-transfer baseline)", start="scratch")
+L2 = Method(
+    "L2 towards the pre-trained actor's shared trunk (and the critics', with critic_coef > 0)",
+    regularisers=(
+        Uses("l2", fixed={"target": "actor"}),
+        Uses("l2", prefix="critic_", fixed={"target": "critic"}, defaults={"coef": 0.0}),
+    ),
+)
+EPISODIC_MEMORY = Method(
+    "episodic memory: protected pre-training transitions in the replay buffer", memory=10_000
+)
+
+
+def method_of_regulariser(name: str) -> Method:
+    """The method of fine-tuning π_pre with regulariser ``name`` alone, its parameters the
+    regulariser's; described by the class's ``summary`` (or its docstring's first line)."""
+    cls = registry.regularisers[name]
+    summary = cls.summary or (inspect.getdoc(cls) or name).split("\n")[0]
+    return Method(summary, regularisers=(Uses(name),))
+
+
+def argument_docs(cls: type) -> dict[str, str]:
+    """``argument -> its text`` from the ``Args:`` section of ``cls``'s docstring (Google
+    style, as every regulariser here documents its arguments)."""
+    text = inspect.getdoc(cls) or ""
+    match = re.search(r"^Args:\n((?:[ \t]+.*\n?|\n)+)", text, re.M)
+    if match is None:
+        return {}
+    docs: dict[str, str] = {}
+    current = None
+    for line in match.group(1).splitlines():
+        entry = re.match(r"^ {4}(\w+)(?: \([^)]*\))?: (.*)", line)
+        if entry:
+            current = entry.group(1)
+            docs[current] = entry.group(2).strip()
+        elif current and line.strip():
+            docs[current] += " " + line.strip()
+    return docs
+
+
+def _is_data(hint: Any) -> bool:
+    if typing.get_origin(hint) is Literal:
+        return True
+    return hint in DATA_TYPES

@@ -1,0 +1,206 @@
+"""The registries: every regulariser, method, agent family and testbed a matrix can name.
+
+One registry per kind, each a mapping from the name a matrix file uses to the object. The
+built-ins are listed here by import path (``module:attribute``) and imported when first looked
+up, so that importing the registry is cheap and no lower layer has to import a higher one to
+register itself: the runner, the report, ``forgetting-bench list`` and the matrix validation all
+read these registries, and nothing else lists names.
+
+Code from outside the package adds to them in one of two ways (``docs/extending.md``):
+
+- an explicit call, ``registry.regularisers.register("mine", MyRegulariser)``, in a module that
+  a matrix names in its ``plugins = ["my_package.bench"]`` list: the driver and every worker
+  import those modules before a cell runs;
+- an entry point in the group :data:`ENTRY_POINT_GROUP` of the user's package, naming such a
+  module (or a function, which is called): it is loaded the first time any registry is read.
+
+A method need not be registered to be named: every registered regulariser is also a method
+(fine-tuning with that regulariser alone, its parameters settable from a matrix), see
+:func:`forgetting_bench.methods.method_of_regulariser`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from typing import Any, Generic, TypeVar
+
+from forgetting_bench.errors import ConfigError, UnknownNameError
+
+T = TypeVar("T")
+
+ENTRY_POINT_GROUP = "forgetting_bench.plugins"
+"""The entry-point group a package declares its plugins in (``pyproject.toml``:
+``[project.entry-points."forgetting_bench.plugins"] mine = "my_package.bench"``)."""
+
+
+def import_object(path: str) -> Any:
+    """The object at ``module:attribute`` (or the module, for a bare module path)."""
+    module, _, attribute = path.partition(":")
+    loaded = importlib.import_module(module)
+    return getattr(loaded, attribute) if attribute else loaded
+
+
+class Registry(Generic[T]):
+    """Named objects of one kind: built-ins by import path, then whatever is registered.
+
+    Args:
+        kind: what the objects are, for messages (``"testbed"``).
+        builtins: name -> ``module:attribute`` of each built-in, imported on first look-up.
+        derive: ``name -> object or None``, for names not registered (methods derived from
+            regularisers); ``derived`` lists those names.
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        builtins: Mapping[str, str],
+        derive: Callable[[str], T | None] | None = None,
+        derived: Callable[[], Iterable[str]] | None = None,
+    ) -> None:
+        self.kind = kind
+        self._builtins = dict(builtins)
+        self._loaded: dict[str, T] = {}
+        self._derive, self._derived = derive, derived
+
+    def register(self, name: str, obj: T, *, replace: bool = False) -> T:
+        """Add ``obj`` under ``name`` (returned, so it can decorate a class). A name that is
+        taken is refused unless ``replace``."""
+        if not name or not isinstance(name, str):
+            raise ConfigError(f"a {self.kind} needs a non-empty name, got {name!r}")
+        load_entry_points()
+        if not replace and name in self._names():
+            raise ConfigError(
+                f"{self.kind} {name!r} is already registered; pick another name, or pass "
+                "replace=True to replace it"
+            )
+        self._builtins.pop(name, None)
+        self._loaded[name] = obj
+        return obj
+
+    def __getitem__(self, name: str) -> T:
+        load_entry_points()
+        if name in self._loaded:
+            return self._loaded[name]
+        if name in self._builtins:
+            self._loaded[name] = import_object(self._builtins.pop(name))
+            return self._loaded[name]
+        derived = self._derive(name) if self._derive is not None else None
+        if derived is None:
+            raise UnknownNameError(self.kind, name, list(self))
+        return derived
+
+    def __contains__(self, name: object) -> bool:
+        return isinstance(name, str) and name in list(self)
+
+    def __iter__(self) -> Iterator[str]:
+        """The names, registered ones in registration order (built-ins first), then derived."""
+        load_entry_points()
+        names = self._names()
+        if self._derived is not None:
+            names += [n for n in self._derived() if n not in names]
+        return iter(names)
+
+    def items(self) -> list[tuple[str, T]]:
+        return [(name, self[name]) for name in self]
+
+    def _names(self) -> list[str]:
+        return [*self._loaded, *(n for n in self._builtins if n not in self._loaded)]
+
+
+_entry_points_loaded = False
+
+
+def load_entry_points() -> None:
+    """Load the plugins of :data:`ENTRY_POINT_GROUP` (once per process)."""
+    global _entry_points_loaded
+    if _entry_points_loaded:
+        return
+    _entry_points_loaded = True  # first: a plugin registering things reads the registries
+    for entry in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        _call(entry.load(), f"entry point {entry.name!r} ({entry.value})")
+
+
+def load_plugins(modules: Iterable[str]) -> None:
+    """Import each plugin module (``my_package.bench``, or ``module:function``, which is then
+    called): what a matrix's ``plugins`` names. :class:`ConfigError` if one cannot be
+    imported."""
+    load_entry_points()
+    for path in modules:
+        try:
+            loaded = import_object(path)
+        except ImportError as error:
+            raise ConfigError(
+                f"cannot import plugin {path!r}: {error}; a plugin is an importable module "
+                "(on sys.path or PYTHONPATH), optionally :function"
+            ) from None
+        except AttributeError as error:
+            raise ConfigError(f"plugin {path!r}: {error}") from None
+        _call(loaded, f"plugin {path!r}")
+
+
+def _call(loaded: Any, what: str) -> None:
+    """A plugin is a module (importing it registered its things) or a function to call."""
+    if callable(loaded) and not isinstance(loaded, type):
+        loaded()
+    elif not hasattr(loaded, "__file__") and not hasattr(loaded, "__path__"):
+        raise ConfigError(f"{what} is neither a module nor a function: {loaded!r}")
+
+
+def _regulariser_names() -> list[str]:
+    return list(regularisers)
+
+
+def _method_of_regulariser(name: str) -> Any:
+    from forgetting_bench.methods import method_of_regulariser
+
+    return method_of_regulariser(name) if name in regularisers else None
+
+
+regularisers: Registry[Any] = Registry(
+    "regulariser",
+    {
+        "l2": "forgetting_bench.regularisers.l2:L2",
+        "ewc": "forgetting_bench.regularisers.ewc:EWC",
+        "bc": "forgetting_bench.regularisers.bc:BehaviouralCloning",
+        "kl": "forgetting_bench.regularisers.kl_prior:KLToPrior",
+        "bcel": "forgetting_bench.regularisers.bcel:BCExpertLogLikelihood",
+    },
+)
+"""Regulariser classes (:class:`~forgetting_bench.regularisers.base.Regulariser` subclasses)."""
+
+methods: Registry[Any] = Registry(
+    "method",
+    {
+        name: f"forgetting_bench.methods:{attribute}"
+        for name, attribute in (
+            ("finetune", "FINETUNE"),
+            ("scratch", "SCRATCH"),
+            ("l2", "L2"),
+            ("em", "EPISODIC_MEMORY"),
+        )
+    },
+    derive=_method_of_regulariser,
+    derived=_regulariser_names,
+)
+"""Methods (:class:`~forgetting_bench.methods.Method`); every regulariser is one too."""
+
+families: Registry[Any] = Registry(
+    "agent family",
+    {
+        "sac": "forgetting_bench.agents.families:SAC_FAMILY",
+        "ppo": "forgetting_bench.agents.families:PPO_FAMILY",
+    },
+)
+"""Agent families (:class:`~forgetting_bench.agents.families.AgentFamily`)."""
+
+testbeds: Registry[Any] = Registry(
+    "testbed",
+    {
+        "mdp": "forgetting_bench.testbeds.mdp.testbed:TESTBED",
+        "apple": "forgetting_bench.testbeds.apple.testbed:TESTBED",
+        "robotic": "forgetting_bench.testbeds.robotic.testbed:TESTBED",
+    },
+)
+"""Testbeds (:class:`~forgetting_bench.testbeds.Testbed`)."""
