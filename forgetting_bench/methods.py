@@ -42,7 +42,7 @@ class Parameter:
     @property
     def type_name(self) -> str:
         if typing.get_origin(self.annotation) is Literal:
-            return " | ".join(map(repr, typing.get_args(self.annotation)))
+            return " or ".join(map(repr, typing.get_args(self.annotation)))
         return self.annotation.__name__
 
 
@@ -58,6 +58,8 @@ class Uses:
     """Arguments the method fixes (not settable): ``{"target": "critic"}``."""
     defaults: Mapping[str, Any] = field(default_factory=dict)
     """The method's defaults where they differ from the class's."""
+    note: str = ""
+    """Put before each of its parameters' docs (what this use of the regulariser is for)."""
 
     def parameters(self) -> list[Parameter]:
         cls = registry.regularisers[self.regulariser]
@@ -74,7 +76,8 @@ class Uses:
                     "every data argument of a registered regulariser needs one"
                 )
             default = self.defaults.get(name, argument.default)
-            found.append(Parameter(self.prefix + name, hint, default, docs.get(name, "")))
+            doc = f"{self.note}{docs.get(name, '')}"
+            found.append(Parameter(self.prefix + name, hint, default, doc))
         return found
 
     def build(self, params: Mapping[str, Any]) -> Regulariser:
@@ -166,7 +169,13 @@ L2 = Method(
     "L2 towards the pre-trained actor's shared trunk (and the critics', with critic_coef > 0)",
     regularisers=(
         Uses("l2", fixed={"target": "actor"}),
-        Uses("l2", prefix="critic_", fixed={"target": "critic"}, defaults={"coef": 0.0}),
+        Uses(
+            "l2",
+            prefix="critic_",
+            fixed={"target": "critic"},
+            defaults={"coef": 0.0},
+            note="the critics' L2 (0: none): ",
+        ),
     ),
 )
 EPISODIC_MEMORY = Method(
@@ -205,3 +214,19 @@ def _is_data(hint: Any) -> bool:
     if typing.get_origin(hint) is Literal:
         return True
     return hint in DATA_TYPES
+
+
+def markdown_tables() -> str:
+    """The registered methods as ``docs/methods.md`` shows them (a test checks the file against
+    this): what each does, then every parameter with its type, default and meaning."""
+    lines = ["| method | starts from | what fine-tuning adds |", "|---|---|---|"]
+    for name, method in registry.methods.items():
+        start = "π_pre" if method.start == "pretrained" else "scratch"
+        lines.append(f"| `{name}` | {start} | {method.description} |")
+    lines += ["", "| parameter (`params.<method>.<name>`) | type | default | meaning |",
+              "|---|---|---|---|"]  # fmt: skip
+    for name, method in registry.methods.items():
+        for p in method.parameters().values():
+            doc = p.doc.replace("|", "\\|")
+            lines.append(f"| `{name}.{p.name}` | {p.type_name} | `{p.default!r}` | {doc} |")
+    return "\n".join(lines) + "\n"

@@ -122,6 +122,9 @@ class AgentFamily(ABC):
         first chunk starts fine-tuning's own step count."""
         agent.env.seed(episode_seed)
         agent._last_obs = None  # SB3 resets (with that seed) when learn() begins
+        self._learn(agent, steps, first)
+
+    def _learn(self, agent: RegularisedAlgorithm, steps: int, first: bool) -> None:
         agent.learn(steps, reset_num_timesteps=first)
 
     def save(self, agent: RegularisedAlgorithm, directory: Path) -> None:
@@ -206,6 +209,14 @@ class PPOFamily(AgentFamily):
     @property
     def off_policy(self) -> bool:
         return False
+
+    def _learn(self, agent: RegularisedAlgorithm, steps: int, first: bool) -> None:
+        # SB3 writes a rollout's training values with the next rollout's step, so the last
+        # rollout of a chunk would be logged twice at the chunk's step (once by SB3 at the
+        # chunk's end, once by the next chunk); instead SB3's log is written once a chunk, at
+        # its end, with the chunk's last training values.
+        agent.learn(steps, reset_num_timesteps=first, log_interval=None)
+        agent.dump_logs()  # type: ignore[attr-defined]
 
     def policy_network(self, policy: Any) -> nn.Module:
         return SB3PolicyPath(policy)

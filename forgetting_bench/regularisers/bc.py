@@ -42,7 +42,7 @@ class BehaviouralCloning(MemoryRegulariser):
     """
 
     name = "bc"
-    summary = "behavioural cloning of pi_pre on stored pre-training states"
+    summary = "behavioural cloning of π_pre on stored pre-training states"
     columns = (
         frozenset({"observations", "mean", "log_std"}),
         frozenset({"observations", "logits"}),

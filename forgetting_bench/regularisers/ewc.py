@@ -57,7 +57,7 @@ class EWC(Regulariser):
     """
 
     name = "ewc"
-    summary = "EWC on the actor's trunk (diagonal Fisher of pi_pre)"
+    summary = "EWC on the actor's trunk (diagonal Fisher of π_pre)"
 
     def __init__(
         self,

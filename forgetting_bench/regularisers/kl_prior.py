@@ -33,13 +33,14 @@ class KLToPrior(Regulariser):
     one per environment step; PPO: the epochs over a rollout).
 
     ``start`` keeps a frozen deep copy of the network (eval mode, no grad) as π_pre. The saved
-    state holds that copy's ``state_dict``, ``coef_t`` and ``env_steps`` (``t``). A fresh regulariser can be given
-    ``load_state_dict(saved)`` without ``start``: the prior is then materialised at the first
-    ``penalty`` (or by :meth:`verify`) as a deep copy of the network passed there (which must
-    have the prior's architecture) loaded with the saved weights. A strict load refuses keys
-    other than ``prior.*`` and ``coef_t``, a missing ``coef_t``, and prior weights that do not
-    match the network's keys; ``strict=False`` ignores other keys, starts a missing ``coef_t``
-    at ``coef`` (and ``env_steps`` at 0) and leaves the prior's weights that are missing at the network's.
+    state holds that copy's ``state_dict``, ``coef_t`` and ``env_steps`` (``t``). A fresh
+    regulariser can be given ``load_state_dict(saved)`` without ``start``: the prior is then
+    materialised at the first ``penalty`` (or by :meth:`verify`) as a deep copy of the network
+    passed there (which must have the prior's architecture) loaded with the saved weights. A
+    strict load refuses keys other than ``prior.*``, ``coef_t`` and ``env_steps``, a missing
+    ``coef_t`` or ``env_steps``, and prior weights that do not match the network's keys;
+    ``strict=False`` ignores other keys, starts a missing ``coef_t`` at ``coef`` (and
+    ``env_steps`` at 0) and leaves the prior's weights that are missing at the network's.
 
     Args:
         coef: the initial coefficient (per nat).
@@ -52,7 +53,7 @@ class KLToPrior(Regulariser):
     """
 
     name = "kl"
-    summary = "KL to the frozen pi_pre on the online batch: kickstarting, or VPT-style (mode)"
+    summary = "KL to the frozen π_pre on the online batch: kickstarting, or VPT-style (mode)"
 
     def __init__(
         self,

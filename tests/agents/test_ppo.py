@@ -150,3 +150,27 @@ def test_vpt_kl_replaces_the_entropy_bonus() -> None:
         final.append(_params(model))
     for name in final[0]:
         assert torch.equal(final[0][name], final[1][name]), name
+
+
+class RecordedKL(KLToPrior):
+    """KL-to-prior recording the coefficient of every penalty it returns."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.seen: list[float] = []
+
+    def penalty(self, network: torch.nn.Module, observations: torch.Tensor) -> torch.Tensor:
+        self.seen.append(self.coef_t)
+        return super().penalty(network, observations)
+
+
+def test_kl_decays_per_environment_step_not_per_gradient_step() -> None:
+    """Every gradient step of a PPO update (epochs x minibatches over one rollout) uses the
+    coefficient of the environment steps collected so far: coef·decay^(64 k) in rollout k."""
+    kl = RecordedKL(coef=1.0, decay=0.99)
+    model = RegularisedPPO("MlpPolicy", gym.make("Pendulum-v1"), regularisers=[kl], **KWARGS)
+    model.start_finetuning()
+    model.learn(128)
+    per_update = 2 * 64 // 32  # n_epochs x minibatches
+    assert kl.seen == [0.99**64] * per_update + [0.99**128] * per_update
+    assert kl.env_steps == 128

@@ -137,3 +137,15 @@ def test_vpt_kl_replaces_every_entropy_term_and_alpha_is_not_learned() -> None:
     # The control: in kickstarting mode alpha does change training.
     kick = [_params(_finetuned_with_kl("kickstarting", c)) for c in (0.1, 10.0)]
     assert not torch.equal(kick[0]["critic.qf0.0.weight"], kick[1]["critic.qf0.0.weight"])
+
+
+def test_kl_decays_per_environment_step() -> None:
+    """SAC updates once per environment step after ``learning_starts``: the update after step t
+    uses coef·decay^t (the random steps before learning count)."""
+    kl = KLToPrior(coef=1.0, decay=0.99)
+    model = RegularisedSAC("MlpPolicy", gym.make("Pendulum-v1"), regularisers=[kl], **KWARGS)
+    model.start_finetuning()
+    model.learn(150)
+    assert kl.env_steps == 150 and kl.coef_t == pytest.approx(0.99**150, rel=1e-12)
+    model.learn(10, reset_num_timesteps=False)
+    assert kl.env_steps == 160

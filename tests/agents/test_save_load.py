@@ -14,10 +14,10 @@ import pytest
 import torch
 from stable_baselines3 import PPO, SAC
 
-from forgetting_bench.agents.training_state import load_training_state, save_training_state
 from forgetting_bench.agents.ppo import RegularisedPPO
 from forgetting_bench.agents.regularised import LEGACY_STATE_MEMBER, STATE_MEMBER
 from forgetting_bench.agents.sac import RegularisedSAC
+from forgetting_bench.agents.training_state import load_training_state, save_training_state
 from forgetting_bench.errors import CheckpointError, CheckpointNotFoundError
 from forgetting_bench.regularisers import EWC, L2, BehaviouralCloning, KLToPrior
 from forgetting_bench.regularisers.base import PretrainData

@@ -25,13 +25,14 @@ PARAMS = {
     "steps": 600,
     "eval_every": 100,
 }
+PPO = {"agent": "ppo", "steps": 640, "eval_every": 128, "n_steps": 64}  # two rollouts a chunk
 
 
-def _matrix(path: Path, method: str) -> Path:
-    inline = ", ".join(f"{k} = {json.dumps(v)}" for k, v in PARAMS.items())
+def _matrix(path: Path, params: dict, method: str) -> Path:
+    inline = ", ".join(f"{k} = {json.dumps(v)}" for k, v in params.items())
     path.write_text(
         f'[[experiment]]\ntestbed = "robotic"\nmethods = ["{method}"]\nseeds = 1\n'
-        f"params = {{ {inline} }}\n"
+        f"params = {{ {inline}, {method} = {{ memory_size = 100 }} }}\n"
     )
     return path
 
@@ -50,12 +51,13 @@ def _checkpoint_steps(out: Path) -> list[int]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["bc", "em"])
+@pytest.mark.parametrize(("agent", "method"), [("sac", "bc"), ("sac", "em"), ("ppo", "bc")])
 def test_a_killed_run_resumes_from_its_checkpoint_and_equals_an_uninterrupted_one(
-    tmp_path: Path, method: str
+    tmp_path: Path, agent: str, method: str
 ) -> None:
     env = {**os.environ, "FORGETTING_BENCH_CACHE": str(tmp_path / "cache")}
-    matrix = _matrix(tmp_path / "m.toml", method)
+    params = {**PARAMS, **(PPO if agent == "ppo" else {})}
+    matrix = _matrix(tmp_path / "m.toml", params, method)
     reference = tmp_path / "reference"
     proc = _run(matrix, reference, env)
     assert proc.wait(timeout=600) == 0, proc.communicate()
@@ -73,7 +75,7 @@ def test_a_killed_run_resumes_from_its_checkpoint_and_equals_an_uninterrupted_on
     run = RunDirectory(out, run_dir.name)
     assert not run.complete
     killed_at = max(_checkpoint_steps(out))
-    assert 200 <= killed_at < PARAMS["steps"]
+    assert 200 <= killed_at < params["steps"]
     assert run.progress()["step"] >= killed_at
 
     proc = _run(matrix, out, env)
@@ -90,7 +92,7 @@ def test_a_killed_run_resumes_from_its_checkpoint_and_equals_an_uninterrupted_on
     # The SB3 log goes on from the checkpoint: every evaluation logged once, in order.
     log = pd.read_csv(run.path / "sb3" / "progress.csv")
     success = log[log["key"] == "eval/success"]
-    assert success["step"].tolist() == list(range(0, PARAMS["steps"] + 1, PARAMS["eval_every"]))
+    assert success["step"].tolist() == list(range(0, params["steps"] + 1, params["eval_every"]))
     assert not log.duplicated(["step", "key"]).any()
     # Every logged key is defined in the docs' table; eval/ keys are the metrics' columns.
     documented = _documented_log_keys()

@@ -12,6 +12,8 @@ import pytest
 import torch
 from scipy.special import expit
 
+from forgetting_bench.config import field_docs, from_mapping
+from forgetting_bench.errors import ConfigError
 from forgetting_bench.testbeds.apple.reinforce import (
     METRIC_COLUMNS,
     AppleConfig,
@@ -25,8 +27,6 @@ from forgetting_bench.testbeds.apple.reinforce import (
     summarise_seeds,
     train_apple,
 )
-from forgetting_bench.config import field_docs, from_mapping
-from forgetting_bench.errors import ConfigError
 
 SMALL = AppleConfig(M=5, c=0.3, pretrain_episodes=50, finetune_episodes=100, eval_every=50)
 

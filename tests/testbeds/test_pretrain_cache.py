@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from forgetting_bench.testbeds.robotic import pretrained
-from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, open_pretrained, pretrain
 from forgetting_bench.errors import CheckpointError
+from forgetting_bench.testbeds.robotic import pretrained
 from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
+from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, open_pretrained, pretrain
 from forgetting_bench.testbeds.robotic.sequences import load_sequence
 
 BC = PretrainConfig(

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forgetting_bench.testbeds.robotic import pretrained
-from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, open_pretrained, pretrain
 from forgetting_bench.agents.sac import RegularisedSAC
 from forgetting_bench.errors import CheckpointError, ConfigError, UnknownNameError
+from forgetting_bench.testbeds.robotic import pretrained
 from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
+from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, open_pretrained, pretrain
 from forgetting_bench.testbeds.stitched import StitchedEnv
 
 TINY = PretrainConfig(

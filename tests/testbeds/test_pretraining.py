@@ -8,12 +8,12 @@ import torch
 from stable_baselines3 import SAC
 
 from forgetting_bench.agents.networks import CWSACPolicy
+from forgetting_bench.testbeds.robotic.env import SequenceExpert, make_robotic_sequence
 from forgetting_bench.testbeds.robotic.pretraining import (
     behavioural_cloning,
     collect_expert_data,
     stage_success,
 )
-from forgetting_bench.testbeds.robotic.env import SequenceExpert, make_robotic_sequence
 
 
 @pytest.fixture(scope="module")
@@ -99,8 +99,8 @@ def test_transitions_are_consistent_and_round_trip(env, data, tmp_path) -> None:
 
 
 def test_a_corrupt_transitions_file_is_one_clear_error(tmp_path) -> None:
-    from forgetting_bench.testbeds.robotic.pretraining import Transitions
     from forgetting_bench.errors import CheckpointError
+    from forgetting_bench.testbeds.robotic.pretraining import Transitions
 
     path = tmp_path / "bad.npz"
     path.write_bytes(b"garbage")

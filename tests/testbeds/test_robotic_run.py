@@ -12,13 +12,16 @@ import pandas as pd
 import pytest
 import torch
 
-from forgetting_bench.testbeds.robotic.pretrained import pretrain
-from forgetting_bench.testbeds.robotic import run as robotic
-from forgetting_bench.experiment.executor import run_cells
-from forgetting_bench.experiment.matrix import load_matrix, parse_matrix
 from forgetting_bench import registry
 from forgetting_bench.agents.families import SAC_FAMILY
+from forgetting_bench.errors import ConfigError
+from forgetting_bench.experiment.executor import run_cells
+from forgetting_bench.experiment.matrix import load_matrix, parse_matrix
 from forgetting_bench.methods import MethodConfig
+from forgetting_bench.runs.rundir import RunDirectory
+from forgetting_bench.testbeds.robotic import run as robotic
+from forgetting_bench.testbeds.robotic.env import SequenceExpert, make_robotic_sequence
+from forgetting_bench.testbeds.robotic.pretrained import pretrain
 from forgetting_bench.testbeds.robotic.run import (
     Probes,
     RoboticConfig,
@@ -30,8 +33,6 @@ from forgetting_bench.testbeds.robotic.run import (
     run_robotic,
     success_row,
 )
-from forgetting_bench.runs.rundir import RunDirectory
-from forgetting_bench.testbeds.robotic.env import SequenceExpert, make_robotic_sequence
 from forgetting_bench.testbeds.robotic.sequences import load_sequence
 
 TINY = dict(
@@ -192,7 +193,8 @@ def test_a_method_s_parameters_reach_its_regularisers_from_the_registry() -> Non
     (kl,) = method("kl", mode="vpt", decay=0.99, floor=0.1).regularisers()
     assert (kl.mode, kl.decay, kl.floor) == ("vpt", 0.99, 0.1) and kl.replaces_entropy
     assert [r.target for r in method("l2", critic_coef=0.5).regularisers()] == ["actor", "critic"]
-    assert method("l2").regularisers()[0].target == "actor" and len(method("l2").regularisers()) == 1
+    (actor_only,) = method("l2").regularisers()  # critic_coef 0: no critic regulariser
+    assert actor_only.target == "actor"
     assert method("finetune").regularisers() == [] and method("em").regularisers() == []
     assert method("em", memory_size=7).memory_size == 7 and method("finetune").memory_size is None
 
@@ -246,6 +248,30 @@ def test_a_damaged_checkpoint_is_skipped_for_the_previous_one(
 
 
 @pytest.mark.slow
+def test_ppo_runs_every_regulariser_that_applies_and_resumes_to_the_same_numbers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A PPO cell (BC pre-training of SB3's Gaussian MLP policy) with BC, EWC, L2 (on both
+    paths) and KL: continued from its last checkpoint, each run ends with the metrics of the
+    uninterrupted run; episodic memory is refused for an on-policy agent."""
+    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path / "cache"))  # its own artefact
+    config = RoboticConfig(**{**TINY, "agent": "ppo", "steps": 256, "eval_every": 128,
+                              "n_steps": 64})  # fmt: skip
+    for name, params in (("bc", {}), ("ewc", {}), ("l2", {"critic_coef": 1.0}), ("kl", {})):
+        work_dir = tmp_path / name
+        reference = run_robotic(config, 0, method(name, **params), work_dir=work_dir)
+        assert sorted(int(p.name) for p in (work_dir / "checkpoints").iterdir()) == [0, 128]
+        resumed = run_robotic(config, 0, method(name, **params), work_dir=work_dir)  # from 128
+        pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
+        assert {"cka/actor.layer1", "cka/critic.layer1"} <= set(reference.metrics)
+        assert reference.metrics["kl_prior"].iloc[-1] > 0
+    with pytest.raises(ConfigError, match=r"method 'em' keeps .* needs an off-policy agent"):
+        run_robotic(config, 0, method("em"))
+    with pytest.raises(ConfigError, match="eval_every=150 for agent 'ppo'; valid: a multiple"):
+        RoboticConfig(**{**TINY, "agent": "ppo", "n_steps": 100})
+
+
+@pytest.mark.slow
 def test_methods_share_the_pretrained_model_and_differ_in_training(cache: Path) -> None:
     config = RoboticConfig(**TINY)
     finetune = run_robotic(config, 0, method("finetune")).metrics
@@ -275,8 +301,8 @@ def test_robotic_cells_run_from_a_matrix(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_the_report_compares_methods_and_moves_with_its_directory(tmp_path: Path) -> None:
-    from forgetting_bench.runs.rundir import record_matrix
     from forgetting_bench.report.build import build_report
+    from forgetting_bench.runs.rundir import record_matrix
 
     params = ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in TINY.items())
     text = (

@@ -16,6 +16,10 @@ from gymnasium.utils.env_checker import check_env
 from forgetting_bench.errors import ConfigError, UnknownNameError
 from forgetting_bench.testbeds import robotic_sequence_id
 from forgetting_bench.testbeds.robotic.check import check_sequence
+from forgetting_bench.testbeds.robotic.env import (
+    SequenceExpert,
+    make_robotic_sequence,
+)
 from forgetting_bench.testbeds.robotic.metaworld_stages import (
     GOAL,
     METAWORLD_OBS_DIM,
@@ -23,10 +27,6 @@ from forgetting_bench.testbeds.robotic.metaworld_stages import (
     MetaWorldStage,
     ScriptedExpert,
     StageOptions,
-)
-from forgetting_bench.testbeds.robotic.env import (
-    SequenceExpert,
-    make_robotic_sequence,
 )
 from forgetting_bench.testbeds.robotic.sequences import (
     TaskSequence,

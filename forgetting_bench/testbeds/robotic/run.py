@@ -115,9 +115,10 @@ class RoboticConfig:
     """Off-policy steps of random actions before learning (also after loading π_pre)."""
     buffer_size: int = 100_000
     """Replay buffer size (transitions; off-policy agents)."""
-    n_steps: int = 1_000
-    """Environment steps per rollout (on-policy agents: SB3's ``n_steps``); ``eval_every`` must
-    be a multiple, so that a checkpoint falls between two rollouts."""
+    n_steps: int = 2_048
+    """Environment steps per rollout (on-policy agents: SB3's ``n_steps``, its default; a
+    multiple of PPO's minibatch of 64); ``eval_every`` must be a multiple, so that a checkpoint
+    falls between two rollouts."""
     probe_states: int = 512
     """Pre-training states the probes (log-likelihood, KL, CKA) are computed on."""
     threads: int = 1
