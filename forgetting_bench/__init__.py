@@ -2,13 +2,7 @@
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("forgetting-bench")
-except PackageNotFoundError:  # running from a source tree that was never installed
-    __version__ = "0.0.0+unknown"
-
 from forgetting_bench import testbeds as _testbeds  # noqa: F401 (registers the gymnasium ids)
+from forgetting_bench.provenance import VERSION as __version__
 
 __all__ = ["__version__"]

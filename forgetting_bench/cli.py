@@ -17,8 +17,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
-from forgetting_bench import __version__
 from forgetting_bench.errors import ConfigError, ForgettingBenchError, RunDirectoryError
+from forgetting_bench.provenance import VERSION
 
 if TYPE_CHECKING:
     from forgetting_bench.runs.rundir import RunDirectory
@@ -82,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Benchmark forgetting of pre-trained capabilities in RL fine-tuning.",
     )
-    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    parser.add_argument("--version", action="version", version=f"{PROG} {VERSION}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def command(name: str, summary: str) -> argparse.ArgumentParser:
@@ -212,6 +212,9 @@ def _cmd_list(args: argparse.Namespace) -> int:
         for name, bed in registry.testbeds.items():
             print(f"  {name:14s} {bed.description}")
             print(f"    methods: {', '.join(m for m in registry.methods if bed.supports(m))}")
+        print("agent families (the robotic testbed's agent):")
+        for name, family in registry.families.items():
+            print(f"  {name:14s} {family.algorithm.__name__}: {family.description}")
         print("methods (params.<method>.<parameter> in a matrix):")
         for name, method in registry.methods.items():
             print(f"  {name:14s} {method.description}")

@@ -25,6 +25,9 @@ class UnknownNameError(ConfigError, KeyError):
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0])
 
+    def __reduce__(self) -> tuple:  # picklable, so that it reaches the driver from a worker
+        return (type(self), (self.kind, self.name, self.known))
+
 
 class RunDirectoryError(ForgettingBenchError):
     """A results or run directory is missing, corrupt or not a directory."""
@@ -59,6 +62,9 @@ class IncompatibleStateError(CheckpointError, RuntimeError):
             if keys
         ]
         super().__init__(f"error(s) in loading the state of {owner}: {'; '.join(parts)}")
+
+    def __reduce__(self) -> tuple:
+        return (type(self), (self.owner, self.missing, self.unexpected))
 
     def with_prefix(self, prefix: str, owner: str) -> IncompatibleStateError:
         """The same error with every key name prefixed (as it is named one level up)."""

@@ -18,6 +18,11 @@ from pathlib import Path
 from typing import Any
 
 PACKAGE = Path(__file__).resolve().parent
+try:
+    VERSION = version("forgetting-bench")
+except PackageNotFoundError:  # running from a source tree that was never installed
+    VERSION = "0.0.0+unknown"
+"""The installed package's version (``forgetting_bench.__version__``)."""
 PACKAGES = ("forgetting-bench", "numpy", "scipy", "pandas", "torch", "gymnasium", "matplotlib")
 """The distributions whose versions a cell's ``run.json`` records."""
 

@@ -61,6 +61,7 @@ class Registry(Generic[T]):
     ) -> None:
         self.kind = kind
         self._builtins = dict(builtins)
+        self._order = list(builtins)  # built-ins as declared, then registered ones
         self._loaded: dict[str, T] = {}
         self._derive, self._derived = derive, derived
 
@@ -77,6 +78,8 @@ class Registry(Generic[T]):
             )
         self._builtins.pop(name, None)
         self._loaded[name] = obj
+        if name not in self._order:
+            self._order.append(name)
         return obj
 
     def __getitem__(self, name: str) -> T:
@@ -95,7 +98,8 @@ class Registry(Generic[T]):
         return isinstance(name, str) and name in list(self)
 
     def __iter__(self) -> Iterator[str]:
-        """The names, registered ones in registration order (built-ins first), then derived."""
+        """The names: built-ins as declared, registered ones in registration order, then the
+        derived ones (whatever has been looked up: the order is stable)."""
         load_entry_points()
         names = self._names()
         if self._derived is not None:
@@ -106,7 +110,7 @@ class Registry(Generic[T]):
         return [(name, self[name]) for name in self]
 
     def _names(self) -> list[str]:
-        return [*self._loaded, *(n for n in self._builtins if n not in self._loaded)]
+        return list(self._order)
 
 
 _entry_points_loaded = False
@@ -119,7 +123,12 @@ def load_entry_points() -> None:
         return
     _entry_points_loaded = True  # first: a plugin registering things reads the registries
     for entry in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-        _call(entry.load(), f"entry point {entry.name!r} ({entry.value})")
+        what = f"entry point {entry.name!r} ({entry.value}) of group {ENTRY_POINT_GROUP!r}"
+        try:
+            loaded = entry.load()
+        except (ImportError, AttributeError) as error:
+            raise ConfigError(f"cannot import the plugin of {what}: {error}") from None
+        _call(loaded, what)
 
 
 def load_plugins(modules: Iterable[str]) -> None:
@@ -153,9 +162,9 @@ def _regulariser_names() -> list[str]:
 
 
 def _method_of_regulariser(name: str) -> Any:
-    from forgetting_bench.methods import method_of_regulariser
-
-    return method_of_regulariser(name) if name in regularisers else None
+    if name not in regularisers:
+        return None
+    return import_object("forgetting_bench.methods:method_of_regulariser")(name)
 
 
 regularisers: Registry[Any] = Registry(

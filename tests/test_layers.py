@@ -17,17 +17,20 @@ PACKAGE = Path(__file__).resolve().parents[1] / "forgetting_bench"
 
 LAYERS: dict[str, int] = {
     # 0: foundation, importable by everything
-    "__init__": 0, "errors": 0, "config": 0, "storage": 0, "seeding": 0, "data": 0,
-    "provenance": 0, "registry": 0,
+    "errors": 0, "config": 0, "storage": 0, "seeding": 0, "data": 0, "provenance": 0,
+    "registry": 0,
     "regularisers": 1,
     "metrics": 2,
-    "agents": 3,
-    "methods": 4,
+    "methods": 3,
+    "agents": 4,
     "runs": 5,
     "report": 6,
     "testbeds": 7,
     "experiment": 8,
     "cli": 9,
+    # The package's entry: ``import forgetting_bench`` registers the gymnasium ids (by importing
+    # the testbeds), whatever module below it a user imports.
+    "__init__": 10,
 }  # fmt: skip
 """Top-level module or subpackage of ``forgetting_bench`` -> its layer, lowest first; within a
 layer any import is allowed."""

@@ -61,6 +61,8 @@ class AgentFamily(ABC):
     """The algorithm's keyword arguments every agent of the family is made with."""
     options: tuple[str, ...] = field(default_factory=tuple)
     """The keyword arguments a testbed's config may set (its fields of the same names)."""
+    description: str = ""
+    """One line for ``forgetting-bench list``."""
 
     @property
     @abstractmethod
@@ -248,6 +250,7 @@ SAC_FAMILY = SACFamily(
     dict(learning_rate=1e-3, batch_size=128, buffer_size=100_000, learning_starts=1_000,
          gamma=0.99, tau=0.005, ent_coef="auto"),
     options=("buffer_size", "learning_starts"),
+    description="SAC with Continual World's settings (FPC App. B.1) and its multi-head network",
 )  # fmt: skip
 """SAC with SPEC §3.1's hyperparameters; a testbed sets ``buffer_size`` and ``learning_starts``."""
 
@@ -258,5 +261,6 @@ PPO_FAMILY = PPOFamily(
     dict(learning_rate=3e-4, batch_size=64, n_epochs=10, gamma=0.99, gae_lambda=0.95,
          clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5),
     options=("n_steps",),
+    description="PPO with SB3's defaults and its Gaussian MLP policy; no episodic memory",
 )  # fmt: skip
 """PPO with SB3's default hyperparameters; a testbed sets ``n_steps`` (steps per rollout)."""

@@ -30,6 +30,7 @@ from typing import Any, Protocol
 from tqdm import tqdm
 
 from forgetting_bench import registry
+from forgetting_bench.errors import ConfigError
 from forgetting_bench.experiment.matrix import Cell
 from forgetting_bench.runs.rundir import CellLockedError, RunDirectory
 
@@ -88,13 +89,16 @@ def execute_cell(cell: Cell, results: Path, command: list[str]) -> str | None:
     the same cell at the same time (two drivers on one results directory) is refused instead of
     writing into the same directory.
     """
+    try:  # in a fresh worker, what the cell names (its run id too) needs its plugins
+        registry.load_plugins(cell.plugins)
+    except ConfigError as error:
+        return str(error)
     run_dir = RunDirectory(results, cell.run_id)
     start = time.perf_counter()
     try:
         with run_dir.lock():
             if run_dir.complete:  # finished by another process since the driver looked
                 return None
-            registry.load_plugins(cell.plugins)  # in a fresh worker: what the cell names
             bed = registry.testbeds[cell.testbed]
             run_dir.start(cell.to_dict(), command)
             resume = {"work_dir": run_dir.path} if bed.resumable else {}

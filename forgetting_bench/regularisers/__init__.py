@@ -1,5 +1,6 @@
 """Knowledge-retention regularisers (SPEC §2): a small base class, one module per method, and the
-plain-PyTorch penalty functions they are built on (:mod:`.functional`)."""
+plain-PyTorch penalty functions they are built on (:mod:`.functional`). They are registered, by
+the names a matrix uses, in :data:`forgetting_bench.registry.regularisers`."""
 
 from __future__ import annotations
 
@@ -28,19 +29,9 @@ from forgetting_bench.regularisers.functional import (
 from forgetting_bench.regularisers.kl_prior import KLToPrior
 from forgetting_bench.regularisers.l2 import L2
 
-REGULARISERS: dict[str, type[Regulariser]] = {
-    "l2": L2,
-    "ewc": EWC,
-    "bc": BehaviouralCloning,
-    "kl": KLToPrior,
-    "bcel": BCExpertLogLikelihood,
-}
-"""The methods by the names a matrix file uses."""
-
 __all__ = [
     "EWC",
     "L2",
-    "REGULARISERS",
     "BCExpertLogLikelihood",
     "BehaviouralCloning",
     "CategoricalParams",

@@ -16,11 +16,11 @@ from stable_baselines3.sac.policies import Actor
 from torch import nn
 from torch.distributions import Independent, Normal
 
+from forgetting_bench import registry
 from forgetting_bench.errors import ConfigError, IncompatibleStateError
 from forgetting_bench.regularisers import (
     EWC,
     L2,
-    REGULARISERS,
     BCExpertLogLikelihood,
     BehaviouralCloning,
     KLToPrior,
@@ -77,13 +77,13 @@ def _perturb(network: nn.Module, scale: float = 0.1) -> None:
             param.add_(scale * torch.randn(param.shape, generator=gen))
 
 
-@pytest.mark.parametrize("name", list(REGULARISERS))
+@pytest.mark.parametrize("name", list(registry.regularisers))
 def test_registry_entries_build_start_and_round_trip(
     name: str, actor: Actor, data: PretrainData, online: torch.Tensor
 ) -> None:
     # The registry's name is the method's own (what it logs as reg/<name>), it builds with its
     # defaults alone (as a matrix file's bare method does), and its state survives a round trip.
-    cls = REGULARISERS[name]
+    cls = registry.regularisers[name]
     assert cls.name == name
     reg = cls()
     reg.start(actor, data)
@@ -91,7 +91,7 @@ def test_registry_entries_build_start_and_round_trip(
     fresh = cls()
     fresh.load_state_dict(reg.state_dict())
     assert torch.equal(fresh.penalty(actor, online), reg.penalty(actor, online))
-    assert set(REGULARISERS) == set(FACTORIES)  # every method is under the invariant tests
+    assert set(registry.regularisers) == set(FACTORIES)  # each is under the invariant tests
 
 
 @pytest.mark.parametrize("name", ZERO_AT_ANCHOR)

@@ -156,8 +156,8 @@ class PretrainConfig:
         require(0 < self.target_success <= 1, f"invalid target_success={self.target_success!r}")
 
     def key_inputs(self) -> dict[str, Any]:
-        """What the cache key hashes: every field, the sequence as loaded now, the fingerprint
-        of :data:`CODE` and the versions of :data:`PACKAGES`."""
+        """What the cache key hashes: every field, the sequence as loaded now, the agent family's
+        hyperparameters, the fingerprint of :data:`CODE` and the versions of :data:`PACKAGES`."""
         sequence = load_sequence(self.sequence)
         return {
             "config": asdict(self),
@@ -166,6 +166,8 @@ class PretrainConfig:
                 "pretrained": list(sequence.pretrained),
                 "version": sequence.version,
             },
+            # A family is named by the config; what it stands for (a plugin's may change) is here.
+            "agent": {"hyperparameters": dict(registry.families[self.agent].hyperparameters)},
             "code": {"modules": list(CODE), "fingerprint": code_fingerprint(*CODE)},
             "packages": package_versions(),
         }
