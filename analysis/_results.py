@@ -1,6 +1,7 @@
 """What every analysis script starts with: ``RESULTS_DIR [OUT_DIR]`` (OUT_DIR defaults to
 ``RESULTS_DIR/analysis``), parsed, and the results directory loaded; what the report would say
-in its status (cells left out of the numbers, mixed provenance) goes to stderr."""
+in its status and its RoboticSequence section's warnings (cells left out of the numbers, mixed
+provenance, sequences not recorded) goes to stderr."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pathlib import Path
 
 from forgetting_bench.errors import ForgettingBenchError
 from forgetting_bench.report.results import Results, load_results
+from forgetting_bench.testbeds.robotic.report import read_sequences
 
 
 def results_and_out(
@@ -32,6 +34,6 @@ def results_and_out(
         sys.exit(f"error: {error}")
     for run_id, reason in results.broken.items():
         print(f"warning: broken cell {run_id} left out: {reason}", file=sys.stderr)
-    for note in results.notes:
+    for note in results.notes + read_sequences(results).notes:
         print(f"warning: {note}", file=sys.stderr)
     return results, args.out or args.results / "analysis", args

@@ -2,7 +2,7 @@
 
 Collects ``--episodes`` noisy-expert episodes of the pre-trained stages (clean labels), clones
 them into the CW multi-head actor, and evaluates each stage on its own (deterministic policy),
-with the seeds ``forgetting_bench.agents.pretrained`` derives for the same config.
+with the seeds ``forgetting_bench.testbeds.robotic.pretrained`` derives for the same config.
 
     python analysis/bc_pretraining.py [--sequence main] [--episodes 100] [--eval-episodes 20]
 """
@@ -16,13 +16,13 @@ import torch
 from stable_baselines3 import SAC
 
 from forgetting_bench.agents.networks import CWSACPolicy
-from forgetting_bench.agents.pretrained import PretrainConfig
-from forgetting_bench.agents.pretraining import (
+from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
+from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig
+from forgetting_bench.testbeds.robotic.pretraining import (
     behavioural_cloning,
     collect_expert_data,
     stage_success,
 )
-from forgetting_bench.testbeds.robotic_sequence import make_robotic_sequence
 
 
 def main() -> None:

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 from _results import results_and_out
 
-from forgetting_bench.report import figures, robotic
+from forgetting_bench.report import figures
+from forgetting_bench.testbeds.robotic import figures as robotic_figures
+from forgetting_bench.testbeds.robotic import report as robotic
 
 if __name__ == "__main__":
     results, out, _ = results_and_out(__doc__)
     for index, setting in enumerate(robotic.find_settings(results)):
         path = out / f"fpc_fig12_{index}.png"
         figures.save_figure(
-            figures.plot_cka(robotic.cka_curves(results, setting), setting.name), path
+            robotic_figures.plot_cka(robotic.cka_curves(results, setting), setting.name), path
         )
         print(path)

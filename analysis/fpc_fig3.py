@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from _results import results_and_out
 
-from forgetting_bench.report import figures, robotic
+from forgetting_bench.report import figures
+from forgetting_bench.testbeds.robotic import report as robotic
 
 if __name__ == "__main__":
     results, out, _ = results_and_out(__doc__)

@@ -11,7 +11,9 @@ import argparse
 
 from _results import results_and_out
 
-from forgetting_bench.report import figures, robotic
+from forgetting_bench.report import figures
+from forgetting_bench.testbeds.robotic import figures as robotic_figures
+from forgetting_bench.testbeds.robotic import report as robotic
 
 if __name__ == "__main__":
 
@@ -28,5 +30,7 @@ if __name__ == "__main__":
             print(f"{setting.name}: no per-state probes recorded (arrays.npz)")
             continue
         path = out / f"fpc_fig4_{index}.png"
-        figures.save_figure(figures.plot_loglik_pca(scatter, f"{setting.name} ({args.key})"), path)
+        figures.save_figure(
+            robotic_figures.plot_loglik_pca(scatter, f"{setting.name} ({args.key})"), path
+        )
         print(path)

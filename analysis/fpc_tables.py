@@ -13,8 +13,8 @@ import sys
 
 from _results import results_and_out
 
-from forgetting_bench.report import robotic
 from forgetting_bench.report.tables import interval_table, write_table
+from forgetting_bench.testbeds.robotic import report as robotic
 
 if __name__ == "__main__":
     results, out, _ = results_and_out(__doc__)

@@ -1,9 +1,13 @@
 """Reading a results directory: which cells are complete, broken, failed, incomplete or missing.
 
 A cell enters the numbers only when it is marked complete, the files its ``COMPLETE`` vouches for
-are whole (:meth:`~forgetting_bench.experiment.rundir.RunDirectory.damage`) and every file parses
+are whole (:meth:`~forgetting_bench.runs.rundir.RunDirectory.damage`) and every file parses
 as the run-directory contract says (``docs/run-directory.md``); any other marked-complete cell is
 *broken*, and the report lists it with the reason instead of using or dropping it silently.
+
+What is read here is what every testbed's cells share; what a cell's ``config.json`` says that
+only its testbed understands (a robotic cell's ``resolved`` sequence) is read by that testbed's
+report section, from :attr:`Results.configs`.
 """
 
 from __future__ import annotations
@@ -18,8 +22,8 @@ from typing import Any
 
 import pandas as pd
 
-from forgetting_bench.errors import ForgettingBenchError, RunDirectoryError
-from forgetting_bench.experiment.rundir import (
+from forgetting_bench.errors import RunDirectoryError
+from forgetting_bench.runs.rundir import (
     CELLS,
     CONFIG,
     ERROR,
@@ -29,7 +33,6 @@ from forgetting_bench.experiment.rundir import (
     SUMMARY,
     RunDirectory,
 )
-from forgetting_bench.testbeds.sequences import TaskSequence, load_sequence
 
 
 @dataclass
@@ -37,7 +40,9 @@ class Results:
     """The cells of one results directory.
 
     ``runs`` has one row per usable cell: ``run_id, testbed, method, seed``, one column per
-    parameter (``param.<name>``) and one per summary value (``summary.<name>``).
+    parameter of the testbed (``param.<name>``), one per parameter of the method
+    (``method_param.<name>``, from ``config.json``'s ``method_params``; none for cells written
+    before methods had parameters of their own) and one per summary value (``summary.<name>``).
     """
 
     root: Path
@@ -51,8 +56,6 @@ class Results:
     """Cells that matrix.json lists but that have no run directory."""
     configs: dict[str, dict[str, Any]] = field(default_factory=dict)
     """run id -> the cell's ``config.json``, of every usable cell."""
-    sequences: dict[str, TaskSequence] = field(default_factory=dict)
-    """run id -> the task sequence the cell ran (as it recorded it), for cells with a sequence."""
     notes: list[str] = field(default_factory=list)
     """Warnings about how the cells were read, for the report's status list."""
     tables: dict[str, pd.DataFrame] = field(default_factory=dict, repr=False)
@@ -86,7 +89,7 @@ def load_results(root: Path) -> Results:
             "give the --out directory of `forgetting-bench run`"
         )
     results = Results(root, pd.DataFrame())
-    rows, systems, fallback = [], {}, Counter()
+    rows, systems = [], {}
     for path in sorted((root / CELLS).iterdir()):
         if not path.is_dir():
             continue
@@ -99,14 +102,9 @@ def load_results(root: Path) -> Results:
             continue
         try:
             cell = _read_cell(run_dir)
-            sequence, recorded = _sequence(cell.config)
         except BrokenCellError as error:
             results.broken[path.name] = str(error)
             continue
-        if sequence is not None:
-            results.sequences[path.name] = sequence
-            if not recorded:
-                fallback[(sequence.name, sequence.version)] += 1
         results.configs[path.name] = cell.config
         results.tables[path.name] = cell.metrics
         systems[path.name] = cell.system
@@ -116,16 +114,11 @@ def load_results(root: Path) -> Results:
             "method": cell.config["method"],
             "seed": cell.config["seed"],
             **{f"param.{k}": v for k, v in cell.config["params"].items()},
+            **{f"method_param.{k}": v for k, v in cell.config.get("method_params", {}).items()},
             **{f"summary.{k}": v for k, v in cell.summary.items()
                if not isinstance(v, dict | list)},
         })  # fmt: skip
     results.runs = pd.DataFrame(rows)
-    for (name, version), count in sorted(fallback.items()):
-        results.notes.append(
-            f"{count} cells ran sequence `{name}` without recording it (written before cells "
-            f"recorded their resolved sequence): their stages are taken from today's "
-            f"`sequences/{name}.toml` (version {version}), which may not be what they ran"
-        )
     results.notes += provenance_notes(systems)
     results.missing = _missing(root, set(results.tables) | set(results.failed)
                                | set(results.broken) | set(results.incomplete))  # fmt: skip
@@ -162,9 +155,11 @@ def _read_cell(run_dir: RunDirectory) -> _Cell:
         and all(isinstance(config.get(k), str) for k in ("testbed", "method"))
         and isinstance(config.get("seed"), int)
         and isinstance(config.get("params"), dict)
+        and isinstance(config.get("method_params", {}), dict)
     ):
         raise BrokenCellError(
-            f"{CONFIG} is not a cell record (an object with testbed, method, seed and params)"
+            f"{CONFIG} is not a cell record (an object with testbed, method, seed and params, "
+            "and method_params an object if present)"
         )
     if not isinstance(summary, dict):
         raise BrokenCellError(f"{SUMMARY} is not an object")
@@ -202,32 +197,6 @@ def _metrics(run_dir: RunDirectory) -> pd.DataFrame:
     if (table["step"].diff().dropna() <= 0).any():
         raise BrokenCellError(f"{METRICS}: steps are not increasing")
     return table
-
-
-def _sequence(config: dict[str, Any]) -> tuple[TaskSequence | None, bool]:
-    """The sequence a cell ran and whether it recorded it (``resolved.sequence`` of its
-    ``config.json``); today's sequence file of the same name for cells that did not."""
-    resolved = config.get("resolved")
-    recorded = resolved.get("sequence") if isinstance(resolved, dict) else None
-    if recorded is not None:
-        try:
-            return TaskSequence(
-                str(recorded["name"]), int(recorded["version"]), "",
-                tuple(map(str, recorded["stages"])), tuple(map(str, recorded["pretrained"])),
-            ), True  # fmt: skip
-        except (KeyError, TypeError, ValueError) as error:
-            raise BrokenCellError(
-                f"{CONFIG}: resolved.sequence is malformed ({type(error).__name__}: {error})"
-            ) from None
-    name = config["params"].get("sequence")
-    if name is None:
-        return None, False
-    try:
-        return load_sequence(str(name)), False
-    except ForgettingBenchError as error:
-        raise BrokenCellError(
-            f"{CONFIG} records no resolved sequence, and today's sequences do not have it: {error}"
-        ) from None
 
 
 def provenance_notes(systems: dict[str, dict[str, Any]]) -> list[str]:

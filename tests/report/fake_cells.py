@@ -11,8 +11,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from forgetting_bench.experiment.robotic import RoboticConfig, resolved
-from forgetting_bench.experiment.rundir import (
+from forgetting_bench.runs.rundir import (
     CELLS,
     COMPLETE,
     CONFIG,
@@ -21,6 +20,7 @@ from forgetting_bench.experiment.rundir import (
     SUMMARY,
 )
 from forgetting_bench.storage import manifest
+from forgetting_bench.testbeds.robotic.run import RoboticConfig, resolved
 
 SYSTEM = {"python": "3.11", "git_commit": "abc123", "code": "fingerprint-1"}
 
@@ -95,3 +95,12 @@ def robotic_config(method: str, seed: int, **params: Any) -> dict[str, Any]:
         "params": asdict(config),
         "resolved": resolved(config),
     }
+
+
+def legacy_config(method: str, seed: int, memory: int = 10_000, **params: Any) -> dict[str, Any]:
+    """:func:`robotic_config` as cells wrote it before methods had parameters of their own: the
+    method's ``coef`` (-1: its default) and BC's or EM's ``memory`` among the testbed's
+    ``params``, no ``method_params``."""
+    config = robotic_config(method, seed, **params)
+    config["params"] |= {"coef": -1.0, "memory": memory}
+    return config

@@ -10,10 +10,10 @@ import pytest
 from forgetting_bench.errors import RunDirectoryError
 from forgetting_bench.experiment.executor import run_cells
 from forgetting_bench.experiment.matrix import load_matrix
-from forgetting_bench.experiment.rundir import CELLS, COMPLETE, record_matrix
 from forgetting_bench.report.build import build_report
 from forgetting_bench.report.results import load_results
-from forgetting_bench.report.toys import find_sweeps
+from forgetting_bench.runs.rundir import CELLS, COMPLETE, record_matrix
+from forgetting_bench.testbeds.apple.report import find_sweeps
 
 
 @pytest.fixture
@@ -43,6 +43,8 @@ def test_report_has_tables_and_figures_and_moves_with_its_directory(
         assert f"(figures/{figure})" in text
         assert (results / "report" / "figures" / figure).stat().st_size > 10_000
     assert "| state-coverage" in text and "| imperfect-cloning" in text
+    assert "## Two-state MDP" in text and "## AppleRetrieval" in text
+    assert "## RoboticSequence" not in text  # a section only for the testbeds with cells
     assert "### apple/finetune: c sweep (2 seeds)" in text
     for ext in ("md", "csv", "tex"):
         assert (results / "report" / "tables" / f"mdp.{ext}").is_file()

@@ -7,17 +7,24 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from fake_cells import robotic_config, robotic_metrics, robotic_summary, seal, write_cell
+from fake_cells import (
+    legacy_config,
+    robotic_config,
+    robotic_metrics,
+    robotic_summary,
+    seal,
+    write_cell,
+)
 
 from forgetting_bench.cli import main
 from forgetting_bench.errors import RunDirectoryError
 from forgetting_bench.experiment.matrix import load_matrix
-from forgetting_bench.experiment.rundir import CELLS, METRICS
-from forgetting_bench.report import figures
 from forgetting_bench.report.build import build_report
 from forgetting_bench.report.results import load_results
-from forgetting_bench.report.robotic import find_settings, success_panels
-from forgetting_bench.testbeds.sequences import load_sequence
+from forgetting_bench.runs.rundir import CELLS, METRICS
+from forgetting_bench.testbeds.robotic import figures
+from forgetting_bench.testbeds.robotic.report import find_settings, success_panels
+from forgetting_bench.testbeds.robotic.sequences import load_sequence
 
 LEVEL = {"scratch": 0.4, "finetune": 0.8, "bc": 0.6}
 """Final success of each method's fake runs (a linear climb from 0: AUC = level / 2)."""
@@ -45,6 +52,11 @@ def _matrix_cells(results: Path, spec: str) -> list[str]:
 def _table(results: Path, name: str) -> pd.DataFrame:
     path = results / "report" / "tables" / f"{name}.csv"
     return pd.read_csv(path, dtype=str, keep_default_na=False)
+
+
+def _warnings(page: str) -> str:
+    """The robotic section's head, up to its first subsection: where its warnings are."""
+    return page.split("## RoboticSequence", 1)[1].split("### ", 1)[0]
 
 
 def _main_cells(results: Path, methods=("scratch", "finetune"), seeds=(0, 1), **params) -> None:
@@ -103,12 +115,21 @@ def test_reset_last_layer_settings_share_the_one_scratch_reference(tmp_path: Pat
     assert (tmp_path / "report" / "figures" / "robotic_transfer_1.png").is_file()
 
 
-def test_bc_memory_settings_are_paired_and_one_without_a_reference_is_named(
+SMOKE = {"sequence": "hammer-push-wall", "steps": 400, "eval_every": 200}
+"""The parameters of the ``smoke`` presets that name settings apart (the sequence's stages)."""
+
+
+def test_bc_memory_settings_of_old_cells_are_paired_and_one_without_a_reference_is_named(
     tmp_path: Path,
 ) -> None:
-    run_ids = _matrix_cells(tmp_path, "bc-memory:smoke")
-    config = load_results(tmp_path).configs[run_ids[0]]
-    other = {**config, "params": {**config["params"], "steps": 800}}  # no scratch at 800 steps
+    # bc-memory:smoke as cells wrote it before methods had parameters: BC's memory a parameter
+    # of the testbed (the matrix's grid.memory), so each memory is a setting of its own.
+    for method, memories in (("bc", (100, 1_000, 10_000)), ("scratch", (10_000,)),
+                             ("finetune", (10_000,))):  # fmt: skip
+        for memory in memories:
+            config = legacy_config(method, 0, memory, **SMOKE)
+            _write(tmp_path, f"robotic-{method}-memory{memory}", config, LEVEL[method])
+    other = legacy_config("bc", 0, 100, **SMOKE | {"steps": 800})  # no scratch at 800 steps
     _write(tmp_path, "robotic-bc-800-steps", other, LEVEL["bc"])
 
     settings = {s.name: s for s in find_settings(load_results(tmp_path))}
@@ -116,6 +137,7 @@ def test_bc_memory_settings_are_paired_and_one_without_a_reference_is_named(
         reference = settings[f"steps=400, memory={memory}"].reference
         assert reference.setting == "steps=400, memory=10000" and reference.differs == ("memory",)
     assert settings["steps=800, memory=100"].reference is None
+    assert all(s.labels == ("bc",) for n, s in settings.items() if n != "steps=400, memory=10000")
 
     page = build_report(tmp_path).read_text()
     table = _table(tmp_path, "robotic_forward_transfer").set_index("setting")
@@ -125,9 +147,55 @@ def test_bc_memory_settings_are_paired_and_one_without_a_reference_is_named(
     stages = _table(tmp_path, "robotic_stage_transfer").set_index("setting")
     assert stages.loc["steps=800, memory=100 · hammer-v3", "bc"] == "—"
     assert "robotic settings without a scratch reference: 1" in page
-    assert "`steps=800, memory=100`" in page.split("## ")[0]  # named in the status list
+    assert "`steps=800, memory=100`" in _warnings(page)  # named in the section's warnings
     references = _table(tmp_path, "robotic_references").set_index("setting")
     assert references.loc["steps=800, memory=100"].iloc[0].startswith("**none**")
+
+
+def test_a_grid_over_a_method_parameter_is_one_setting_with_a_label_per_value(
+    tmp_path: Path,
+) -> None:
+    # bc-memory:smoke as the matrix is now: grid.bc = { memory_size = [...] }.
+    run_ids = _matrix_cells(tmp_path, "bc-memory:smoke")
+    results = load_results(tmp_path)
+    bc = results.runs[results.runs["method"] == "bc"]
+    assert sorted(bc["method_param.memory_size"]) == [100, 1_000, 10_000]
+    assert results.runs[results.runs["method"] != "bc"]["method_param.memory_size"].isna().all()
+    (setting,) = find_settings(results)
+    labels = [f"bc (memory_size={m})" for m in (100, 1000, 10000)]
+    assert setting.labels == ("scratch", "finetune", *labels)
+    assert setting.reference.setting == setting.name  # its own scratch runs
+
+    build_report(tmp_path)
+    table = _table(tmp_path, "robotic_forward_transfer").set_index("setting")
+    assert list(table.columns) == ["scratch", "finetune", *labels]
+    for label in labels:
+        assert table.loc["hammer-push-wall · stages solved / N (FPC)", label] == "0.12"
+    forgetting = _table(tmp_path, "robotic_forgetting")
+    assert list(forgetting.columns) == ["setting", "scratch", "finetune", *labels]
+
+    # A method parameter that is the same for all of a method's runs in a setting is not shown.
+    config = results.configs[run_ids[0]]
+    alone = {**config, "params": {**config["params"], "steps": 800}}
+    _write(tmp_path, "robotic-bc-800-steps", alone, LEVEL["bc"])
+    settings = {s.name: s for s in find_settings(load_results(tmp_path))}
+    assert settings["steps=400"].labels == setting.labels
+    assert settings["steps=800"].labels == ("bc",)
+
+
+def test_the_page_has_a_section_for_each_testbed_with_cells_and_names_the_cells_of_others(
+    tmp_path: Path,
+) -> None:
+    _main_cells(tmp_path, seeds=(0,))
+    foreign = {"testbed": "elsewhere", "method": "finetune", "seed": 0, "params": {}}
+    write_cell(tmp_path, "elsewhere-0", foreign, pd.DataFrame({"step": [0, 1], "x": [0.0, 1.0]}))
+    page = build_report(tmp_path).read_text()
+    assert [line for line in page.splitlines() if line.startswith("## ")] == [
+        "## RoboticSequence (FPC §3)"
+    ]
+    status = page.split("## ")[0]
+    assert "- complete cells: 3" in status
+    assert "1 cells of testbed `elsewhere`, which has no report section" in status
 
 
 # Item 14: stage names from each cell's recorded sequence; mixed provenance is warned about.
@@ -153,9 +221,23 @@ def test_stages_come_from_the_sequence_each_cell_recorded(tmp_path: Path) -> Non
         "sequence=main (version 7) · reach-v3",
         "sequence=main (version 7) · push-v3 (pre-trained)",
     ]
-    status = page.split("## ")[0]
-    assert "2 cells ran sequence `main` without recording it" in status
-    assert "today's `sequences/main.toml` (version 1)" in status
+    warnings = _warnings(page)
+    assert "2 cells ran sequence `main` without recording it" in warnings
+    assert "today's `sequences/main.toml` (version 1)" in warnings
+
+
+def test_a_cell_whose_sequence_cannot_be_read_is_left_out_and_named_in_the_section(
+    tmp_path: Path,
+) -> None:
+    _main_cells(tmp_path, seeds=(0,))
+    torn = robotic_config("finetune", 1) | {"resolved": {"sequence": {"name": "main"}}}
+    write_cell(tmp_path, "torn-sequence", torn, robotic_metrics(0.8))
+    (setting,) = find_settings(load_results(tmp_path))
+    assert "torn-sequence" not in set(setting.runs["run_id"])
+    assert (
+        "- warning: cell `torn-sequence` left out of the robotic numbers: config.json: "
+        "resolved.sequence is malformed (KeyError: 'version')"
+    ) in _warnings(build_report(tmp_path).read_text())
 
 
 def test_a_cell_that_recorded_its_sequence_is_a_reference_for_one_that_did_not(
@@ -288,6 +370,6 @@ def test_without_any_scratch_run_the_report_says_why_there_is_no_forward_transfe
     _main_cells(tmp_path, methods=("finetune", "bc"))  # the README's main job: FT against BC
     page = build_report(tmp_path).read_text()
     assert "No setting has a `scratch` reference" in page
-    assert "robotic settings without a scratch reference: 1 — " in page.split("## ")[0]
+    assert "robotic settings without a scratch reference: 1 — " in _warnings(page)
     assert not (tmp_path / "report" / "tables" / "robotic_forward_transfer.csv").exists()
     assert (tmp_path / "report" / "tables" / "robotic_forgetting.csv").is_file()

@@ -1,4 +1,5 @@
-"""Numbers behind the toy-testbed tables and figures (computing only; plotting is figures.py).
+"""AppleRetrieval's section of the report: its sweeps, their tables and figures (the plotting is
+:mod:`forgetting_bench.testbeds.apple.figures`).
 
 Sweeps are found from the runs themselves: for a testbed and method, a *sweep of p* is a set of
 complete runs that share every parameter but ``p`` and hold at least two values of it (for the
@@ -8,13 +9,17 @@ complete runs that share every parameter but ``p`` and hold at least two values 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from forgetting_bench.metrics.bootstrap import bootstrap_ci
+from forgetting_bench.report.page import TABLES, figure_block, table_block
 from forgetting_bench.report.results import Results, param_columns
+from forgetting_bench.report.tables import interval_table, write_table
+from forgetting_bench.testbeds.apple import figures
 
 #: Headline numbers of an AppleRetrieval run (summary keys) shown in its tables and figures.
 APPLE_SUMMARY = {
@@ -137,20 +142,43 @@ def sweep_curves(
     return pd.concat(rows, ignore_index=True)
 
 
-def mdp_table(results: Results) -> pd.DataFrame:
-    """One row per two-state MDP scenario: start, end point of the ascent and the optimum."""
-    runs = results.of("mdp")
-    if not len(runs):
-        return pd.DataFrame()
-    columns = {
-        "param.scenario": "scenario",
-        "summary.theta0": "theta0",
-        "summary.initial_value": "v0(theta0)",
-        "summary.final_theta": "final theta",
-        "summary.final_value": "final v0",
-        "summary.optimum_value": "optimum v0",
-        "summary.steps": "ascent steps",
-    }
-    table = runs.drop_duplicates("param.scenario")[[c for c in columns if c in runs]]
-    table = table.astype({"summary.steps": int}).rename(columns=columns)
-    return table.sort_values("scenario").reset_index(drop=True)
+def section(results: Results, out: Path) -> list[str]:
+    """The AppleRetrieval section: a table per sweep, the sweeps' and the curves' figures."""
+    sweeps = find_sweeps(results, "apple")
+    if not sweeps:
+        return []
+    lines = [
+        "## AppleRetrieval (FPC App. A.1)",
+        "",
+        "Pre-trained on phase 2 only, then fine-tuned on the whole task with REINFORCE. "
+        "Phase-2 success is the forgetting probe (phase 2 evaluated on its own); forgetting is its "
+        "largest drop below the pre-trained level. Cells: mean over seeds [90% bootstrap CI]; "
+        "success rates are exact probabilities of the policy at each evaluation point.",
+        "",
+    ]
+    summaries, curves = [], []
+    for index, sweep in enumerate(sweeps):
+        tidy = sweep_summary(sweep)
+        summaries.append((sweep, tidy))
+        curves.append((sweep, sweep_curves(results, sweep)))
+        name = f"apple_{sweep.method}_{sweep.param}_sweep{index}"
+        table = interval_table(tidy, sweep.param, "metric", APPLE_SUMMARY)
+        write_table(tidy, out / TABLES, f"{name}_values")
+        seeds = sorted(set(tidy["seeds"]))
+        lines += [
+            f"### {sweep.title} ({'/'.join(map(str, seeds))} seeds)",
+            "",
+            *table_block(table, out, name),
+        ]
+    panels = {key: APPLE_SUMMARY[key] for key in ("phase2_max_drop", "full_final")}
+    return [
+        *lines,
+        *figure_block(
+            figures.plot_sweeps(summaries, panels), out, "apple_sweeps.png",
+            "forgetting and success against M and c",
+        ),
+        *figure_block(
+            figures.plot_sweep_curves(curves, APPLE_CURVES), out, "apple_curves.png",
+            "phase-2 and full-task success during fine-tuning",
+        ),
+    ]  # fmt: skip

@@ -1,14 +1,20 @@
-"""Numbers behind the RoboticSequence tables and figures (computing only; plotting is figures.py).
+"""Numbers behind the RoboticSequence tables and figures (computing only; the page is
+:mod:`~forgetting_bench.testbeds.robotic.section`, the plotting
+:mod:`~forgetting_bench.testbeds.robotic.figures`).
 
 A *setting* is a set of complete ``robotic`` runs that share every parameter and the recorded
-task sequence: methods are compared within a setting. Its forward-transfer *reference* is paired
-explicitly: the ``scratch`` runs on the same sequence that differ from the setting only in
-parameters a scratch run does not depend on (``SCRATCH_IGNORES`` of
-:mod:`forgetting_bench.experiment.robotic`, e.g. ``reset_last_layer`` or BC's ``memory``) — its
-own scratch runs when it has them (FPC App. D: FT = (AUC − AUC_b) / (1 − AUC_b), AUC_b the mean
-AUC of the reference runs). A setting without one keeps its rows, with no number. Every table
-is tidy (``mean, low, high``: mean over seeds with its 90% percentile bootstrap interval) until
-:func:`forgetting_bench.report.tables.interval_table` pivots it into FPC's shape.
+task sequence: methods are compared within a setting. A method is shown there under its *label*:
+its name, with the method parameters (``config.json``'s ``method_params``) that vary among its
+runs in the setting, so that a grid over one keeps its cells apart (``bc (memory_size=100)``).
+A setting's forward-transfer *reference* is paired explicitly: the ``scratch`` runs on the same
+sequence that differ from the setting only in parameters a scratch run does not depend on
+(``SCRATCH_IGNORES`` of :mod:`forgetting_bench.testbeds.robotic.run`, e.g. ``reset_last_layer``,
+or the ``coef`` and ``memory`` that cells recorded as parameters before methods had their own)
+— its own scratch runs when it has them (FPC App. D: FT = (AUC − AUC_b) / (1 − AUC_b), AUC_b the
+mean AUC of the reference runs). A setting without one keeps its rows, with no number. Every
+table is tidy (``mean, low, high``: mean over seeds with its 90% percentile bootstrap interval;
+its ``method`` column holds the labels) until :func:`forgetting_bench.report.tables.interval_table`
+pivots it into FPC's shape.
 """
 
 from __future__ import annotations
@@ -16,19 +22,20 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from forgetting_bench.errors import RunDirectoryError
-from forgetting_bench.experiment.robotic import SCRATCH_IGNORES
-from forgetting_bench.experiment.rundir import RunDirectory
+from forgetting_bench.errors import ForgettingBenchError, RunDirectoryError
 from forgetting_bench.metrics.bootstrap import bootstrap_ci
 from forgetting_bench.metrics.transfer import auc, forward_transfer
 from forgetting_bench.report.results import Results
-from forgetting_bench.testbeds.sequences import TaskSequence
+from forgetting_bench.runs.rundir import CONFIG, RunDirectory
+from forgetting_bench.testbeds.robotic.run import SCRATCH_IGNORES
+from forgetting_bench.testbeds.robotic.sequences import TaskSequence, load_sequence
 
 WHOLE_SEQUENCE = {
     "success": "stages solved / N (FPC)",
@@ -36,6 +43,9 @@ WHOLE_SEQUENCE = {
 }
 """The whole sequence's success quantities (``metrics.csv`` columns) and their row labels: FPC's
 (the fraction of the stages solved, mean over episodes) and the stricter every-stage-solved."""
+
+ORDER = {"scratch": 0, "finetune": 1}
+"""Methods shown first, in this order; the others follow by name."""
 
 
 @dataclass(frozen=True)
@@ -55,27 +65,93 @@ class Setting:
 
     name: str
     runs: pd.DataFrame
+    """Its rows of :attr:`Results.runs`, with a ``label`` column (see ``labels``)."""
     sequence: TaskSequence
     """The sequence the runs recorded (``config.json``'s ``resolved.sequence``)."""
     params: dict[str, Any]
+    labels: tuple[str, ...]
+    """What its runs are compared as, in order (``scratch``, ``finetune``, then by name): each
+    method's name, with the method parameters that vary among its runs here."""
     reference: Reference | None = None
 
-    def run_ids(self, method: str) -> list[str]:
-        return self.runs[self.runs["method"] == method].sort_values("seed")["run_id"].tolist()
+    def run_ids(self, label: str) -> list[str]:
+        return self.runs[self.runs["label"] == label].sort_values("seed")["run_id"].tolist()
 
     @property
-    def methods(self) -> list[str]:
-        order = {"scratch": 0, "finetune": 1}
-        return sorted(self.runs["method"].unique(), key=lambda m: (order.get(m, 2), m))
+    def scratch_ids(self) -> list[str]:
+        """Its ``scratch`` runs (whatever their labels)."""
+        scratch = self.runs[self.runs["method"] == "scratch"]
+        return scratch.sort_values("seed")["run_id"].tolist()
 
     @property
     def compared(self) -> dict[str, list[str]]:
-        """Curve label -> run ids: every method, and the reference's scratch runs when they
+        """Curve label -> run ids: every label, and the reference's scratch runs when they
         come from another setting."""
-        compared = {method: self.run_ids(method) for method in self.methods}
-        if self.reference is not None and "scratch" not in compared:
+        compared = {label: self.run_ids(label) for label in self.labels}
+        if self.reference is not None and not self.scratch_ids:
             compared = {"scratch (reference)": list(self.reference.run_ids), **compared}
         return compared
+
+
+@dataclass(frozen=True)
+class Sequences:
+    """The task sequence each complete robotic cell ran, read from its ``config.json``."""
+
+    of: dict[str, TaskSequence]
+    """run id -> the sequence it recorded (``resolved.sequence``), or for a cell written before
+    cells recorded it, today's sequence of the same name."""
+    notes: list[str]
+    """Warnings for the report: cells whose sequence is today's rather than recorded, cells left
+    out because their sequence cannot be read."""
+
+
+def read_sequences(results: Results) -> Sequences:
+    """The sequences of the complete robotic cells of ``results``."""
+    runs = results.of("robotic")
+    of, left_out, fallback = {}, [], Counter()
+    for run_id in runs["run_id"] if len(runs) else []:
+        try:
+            sequence, recorded = _sequence(results.configs[run_id])
+        except ValueError as error:
+            left_out.append(f"cell `{run_id}` left out of the robotic numbers: {error}")
+            continue
+        of[run_id] = sequence
+        if not recorded:
+            fallback[(sequence.name, sequence.version)] += 1
+    notes = [
+        f"{count} cells ran sequence `{name}` without recording it (written before cells "
+        f"recorded their resolved sequence): their stages are taken from today's "
+        f"`sequences/{name}.toml` (version {version}), which may not be what they ran"
+        for (name, version), count in sorted(fallback.items())
+    ]
+    return Sequences(of, notes + left_out)
+
+
+def _sequence(config: dict[str, Any]) -> tuple[TaskSequence, bool]:
+    """The sequence a cell ran and whether it recorded it (``resolved.sequence`` of its
+    ``config.json``); today's sequence file of the same name for cells that did not.
+    :class:`ValueError` with the reason if neither can be read."""
+    resolved = config.get("resolved")
+    recorded = resolved.get("sequence") if isinstance(resolved, dict) else None
+    if recorded is not None:
+        try:
+            return TaskSequence(
+                str(recorded["name"]), int(recorded["version"]), "",
+                tuple(map(str, recorded["stages"])), tuple(map(str, recorded["pretrained"])),
+            ), True  # fmt: skip
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(
+                f"{CONFIG}: resolved.sequence is malformed ({type(error).__name__}: {error})"
+            ) from None
+    name = config["params"].get("sequence")
+    if name is None:
+        raise ValueError(f"{CONFIG} records no sequence, neither resolved nor by name")
+    try:
+        return load_sequence(str(name)), False
+    except ForgettingBenchError as error:
+        raise ValueError(
+            f"{CONFIG} records no resolved sequence, and today's sequences do not have it: {error}"
+        ) from None
 
 
 def _sequence_key(sequence: TaskSequence) -> tuple:
@@ -87,32 +163,53 @@ def _sort_key(values: list[Any]) -> list[tuple[int, Any]]:
     return [(0, v) if isinstance(v, int | float) else (1, str(v)) for v in values]
 
 
+def _varying(records: list[dict[str, Any]]) -> list[str]:
+    """The keys, in order of appearance, whose values are not the same in every record."""
+    keys = dict.fromkeys(k for record in records for k in record)
+    return [k for k in keys if len({json.dumps(r.get(k)) for r in records}) > 1]
+
+
 def find_settings(results: Results) -> list[Setting]:
-    """The settings of the complete robotic runs, each paired with its reference."""
+    """The settings of the complete robotic runs, each paired with its reference (runs whose
+    sequence cannot be read are left out: :func:`read_sequences` says which)."""
+    sequences = read_sequences(results).of
     runs = results.of("robotic")
-    if not len(runs):
-        return []
     groups: dict[str, list[str]] = {}
-    for run_id in runs["run_id"]:
-        params, sequence = results.configs[run_id]["params"], results.sequences[run_id]
-        key = json.dumps([params, _sequence_key(sequence)], sort_keys=True)
+    for run_id in sequences:
+        params = results.configs[run_id]["params"]
+        key = json.dumps([params, _sequence_key(sequences[run_id])], sort_keys=True)
         groups.setdefault(key, []).append(run_id)
     members = [
-        (results.configs[ids[0]]["params"], results.sequences[ids[0]], ids)
-        for ids in groups.values()
+        (results.configs[ids[0]]["params"], sequences[ids[0]], ids) for ids in groups.values()
     ]
     described = [dict(params) for params, _, _ in members]
     for shown, (_, sequence, _) in zip(described, members, strict=True):
         if len({_sequence_key(q) for _, q, _ in members if q.name == sequence.name}) > 1:
             shown["sequence"] = f"{sequence.name} (version {sequence.version})"
-    keys = list(dict.fromkeys(k for shown in described for k in shown))
-    varying = [k for k in keys if len({json.dumps(d.get(k)) for d in described}) > 1]
+    varying = _varying(described)
     settings = []
     for shown, (params, sequence, ids) in zip(described, members, strict=True):
         label = ", ".join(f"{k}={shown.get(k)}" for k in varying) or sequence.name
-        settings.append(Setting(label, runs[runs["run_id"].isin(ids)], sequence, params))
+        labelled, labels = _labelled(runs[runs["run_id"].isin(ids)], results)
+        settings.append(Setting(label, labelled, sequence, params, labels))
     settings.sort(key=lambda s: _sort_key([s.params.get(k) for k in varying]))
     return [dataclasses.replace(s, reference=_reference(s, settings)) for s in settings]
+
+
+def _labelled(runs: pd.DataFrame, results: Results) -> tuple[pd.DataFrame, tuple[str, ...]]:
+    """``runs`` with each one's label (its method, and the method parameters that vary among the
+    runs of that method: ``bc (memory_size=100)``), and the labels in order."""
+    labels: dict[str, str] = {}
+    order: dict[str, tuple] = {}
+    for method, group in runs.groupby("method"):
+        params = {r: results.configs[r].get("method_params", {}) for r in group["run_id"]}
+        varying = _varying(list(params.values()))
+        for run_id, values in params.items():
+            shown = ", ".join(f"{k}={values.get(k)}" for k in varying)
+            labels[run_id] = f"{method} ({shown})" if shown else str(method)
+            key = _sort_key([values.get(k) for k in varying])
+            order[labels[run_id]] = (ORDER.get(str(method), len(ORDER)), str(method), key)
+    return runs.assign(label=runs["run_id"].map(labels)), tuple(sorted(order, key=order.get))
 
 
 def _reference(setting: Setting, settings: list[Setting]) -> Reference | None:
@@ -122,7 +219,7 @@ def _reference(setting: Setting, settings: list[Setting]) -> Reference | None:
     candidates = []
     for other in settings:
         same = _sequence_key(other.sequence) == _sequence_key(setting.sequence)
-        if "scratch" not in other.methods or not same:
+        if not other.scratch_ids or not same:
             continue
         names = setting.params.keys() | other.params.keys()
         differs = tuple(sorted(k for k in names if setting.params.get(k) != other.params.get(k)))
@@ -131,7 +228,7 @@ def _reference(setting: Setting, settings: list[Setting]) -> Reference | None:
     if not candidates:
         return None
     _, name, other, differs = min(candidates, key=lambda c: c[:2])
-    return Reference(name, tuple(other.run_ids("scratch")), differs)
+    return Reference(name, tuple(other.scratch_ids), differs)
 
 
 def reference_table(settings: list[Setting]) -> pd.DataFrame:
@@ -200,10 +297,10 @@ def transfer_table(
             if ref is not None
             else np.nan
         )
-        for method in setting.methods:
-            values = np.array([_auc(results, r, metric) for r in setting.run_ids(method)])
+        for label in setting.labels:
+            values = np.array([_auc(results, r, metric) for r in setting.run_ids(label)])
             rows.append({
-                "setting": setting.name, "method": method, "seeds": len(values),
+                "setting": setting.name, "method": label, "seeds": len(values),
                 **_interval(forward_transfer(values, baseline), seed),
                 "reference": ref.setting if ref is not None else None,
             })  # fmt: skip
@@ -266,32 +363,32 @@ def forgetting_table(results: Results, settings: list[Setting], seed: int = 0) -
         for k, stage in enumerate(setting.sequence.stages):
             if stage not in setting.sequence.pretrained:
                 continue
-            for key, label in FORGETTING.items():
+            for key, shows in FORGETTING.items():
                 column = f"summary.stage{k}_{key}"
-                for method in setting.methods:
-                    runs = setting.runs[setting.runs["method"] == method]
+                for label in setting.labels:
+                    runs = setting.runs[setting.runs["label"] == label]
                     values = runs[column] if column in runs else np.full(len(runs), np.nan)
                     rows.append({
-                        "setting": f"{setting.name} · {stage} · {label}", "method": method,
+                        "setting": f"{setting.name} · {stage} · {shows}", "method": label,
                         **_interval(np.asarray(values, float), seed),
                     })  # fmt: skip
     return pd.DataFrame(rows)
 
 
 def cka_curves(results: Results, setting: Setting) -> pd.DataFrame:
-    """Tidy ``method, network, layer, step, cka``: linear CKA against the pre-trained networks,
-    mean over seeds, for every recorded layer. ``cka/<network>.layer<j>`` is trunk layer j,
-    ``cka/<network>.head<k>`` stage k's head (labelled with the stage's name); ``network`` is
-    ``actor``, ``critic.qf0``, ``critic.qf1``."""
+    """Tidy ``method, network, layer, step, cka`` (``method`` a label of the setting): linear
+    CKA against the pre-trained networks, mean over seeds, for every recorded layer.
+    ``cka/<network>.layer<j>`` is trunk layer j, ``cka/<network>.head<k>`` stage k's head
+    (labelled with the stage's name); ``network`` is ``actor``, ``critic.qf0``, ``critic.qf1``."""
     rows = []
-    for method in setting.methods:
-        tables = [results.metrics(r) for r in setting.run_ids(method)]
+    for label in setting.labels:
+        tables = [results.metrics(r) for r in setting.run_ids(label)]
         mean = pd.concat(tables).groupby("step").mean(numeric_only=True)
         for column in (c for c in mean.columns if c.startswith("cka/")):
             network, layer = _cka_layer(column, setting.sequence)
             curve = {"step": mean.index, "cka": mean[column].to_numpy()}
             rows.append(
-                pd.DataFrame({"method": method, "network": network, "layer": layer, **curve})
+                pd.DataFrame({"method": label, "network": network, "layer": layer, **curve})
             )
     return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
 
@@ -310,8 +407,8 @@ def _cka_layer(column: str, sequence: TaskSequence) -> tuple[str, str]:
 
 @dataclass(frozen=True)
 class LoglikScatter:
-    """FPC Fig. 4: the probe states in 2-D (PCA) and each one's log-likelihood per method and
-    chosen evaluation step."""
+    """FPC Fig. 4: the probe states in 2-D (PCA) and each one's log-likelihood per method (label
+    of the setting) and chosen evaluation step."""
 
     points: np.ndarray
     """``(n, 2)`` the probe states' first two principal components."""
@@ -319,7 +416,7 @@ class LoglikScatter:
     """The fraction of the states' variance each component explains."""
     steps: list[int]
     loglik: dict[str, np.ndarray]
-    """method -> ``(len(steps), n)`` log-likelihood of π_pre's action at each state."""
+    """label -> ``(len(steps), n)`` log-likelihood of π_pre's action at each state."""
 
 
 def pca_2d(x: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
@@ -343,21 +440,21 @@ def pca_2d(x: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
 def loglik_scatter(
     results: Results, setting: Setting, n_steps: int = 4, key: str = "prior_loglik"
 ) -> LoglikScatter | None:
-    """The scatter of the lowest seed every method shares, at ``n_steps`` evaluation points spread
+    """The scatter of the lowest seed every label shares, at ``n_steps`` evaluation points spread
     evenly from the first to the last; None if no run recorded per-state probes."""
-    seeds = set.intersection(*(set(g["seed"]) for _, g in setting.runs.groupby("method")))
+    seeds = set.intersection(*(set(g["seed"]) for _, g in setting.runs.groupby("label")))
     if not seeds:
         return None
     seed = min(seeds)
     runs = setting.runs[setting.runs["seed"] == seed]
     arrays, steps = {}, None
-    for method in setting.methods:
-        run_id = runs[runs["method"] == method]["run_id"].iloc[0]
+    for label in setting.labels:
+        run_id = runs[runs["label"] == label]["run_id"].iloc[0]
         try:
-            arrays[method] = RunDirectory(results.root, run_id).arrays()
+            arrays[label] = RunDirectory(results.root, run_id).arrays()
         except RunDirectoryError:
             return None
-        if key not in arrays[method]:
+        if key not in arrays[label]:
             return None
         steps = results.metrics(run_id)["step"].to_numpy()
     assert steps is not None
@@ -367,5 +464,5 @@ def loglik_scatter(
     points, explained = pca_2d(next(iter(arrays.values()))["probe_observations"])
     return LoglikScatter(
         points, explained, [int(steps[i]) for i in chosen],
-        {method: a[key][chosen] for method, a in arrays.items()},
+        {label: a[key][chosen] for label, a in arrays.items()},
     )  # fmt: skip
