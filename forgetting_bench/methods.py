@@ -182,6 +182,10 @@ EPISODIC_MEMORY = Method(
     "episodic memory: protected pre-training transitions in the replay buffer", memory=10_000
 )
 
+METHODS = {"finetune": FINETUNE, "scratch": SCRATCH, "l2": L2, "em": EPISODIC_MEMORY}
+"""The built-in methods beside those of the regularisers (:data:`forgetting_bench.registry.methods`
+reads this; a new one is added here)."""
+
 
 def method_of_regulariser(name: str) -> Method:
     """The method of fine-tuning π_pre with regulariser ``name`` alone, its parameters the

@@ -43,11 +43,13 @@ def import_object(path: str) -> Any:
 
 
 class Registry(Generic[T]):
-    """Named objects of one kind: built-ins by import path, then whatever is registered.
+    """Named objects of one kind: the built-ins, then whatever is registered.
 
     Args:
         kind: what the objects are, for messages (``"testbed"``).
-        builtins: name -> ``module:attribute`` of each built-in, imported on first look-up.
+        builtins: name -> ``module:attribute`` of each built-in, imported when first looked
+            up; or the ``module:attribute`` of a mapping (or of a function returning one) of
+            every built-in by name, imported when the registry is first read.
         derive: ``name -> object or None``, for names not registered (methods derived from
             regularisers); ``derived`` lists those names.
     """
@@ -55,13 +57,14 @@ class Registry(Generic[T]):
     def __init__(
         self,
         kind: str,
-        builtins: Mapping[str, str],
+        builtins: Mapping[str, str] | str,
         derive: Callable[[str], T | None] | None = None,
         derived: Callable[[], Iterable[str]] | None = None,
     ) -> None:
         self.kind = kind
-        self._builtins = dict(builtins)
-        self._order = list(builtins)  # built-ins as declared, then registered ones
+        self._paths = dict(builtins) if isinstance(builtins, Mapping) else {}
+        self._every: str | None = builtins if isinstance(builtins, str) else None
+        self._order = list(self._paths)  # built-ins as declared, then registered ones
         self._loaded: dict[str, T] = {}
         self._derive, self._derived = derive, derived
 
@@ -70,24 +73,24 @@ class Registry(Generic[T]):
         taken is refused unless ``replace``."""
         if not name or not isinstance(name, str):
             raise ConfigError(f"a {self.kind} needs a non-empty name, got {name!r}")
-        load_entry_points()
-        if not replace and name in self._names():
+        self._load()
+        if not replace and name in self._order:
             raise ConfigError(
                 f"{self.kind} {name!r} is already registered; pick another name, or pass "
                 "replace=True to replace it"
             )
-        self._builtins.pop(name, None)
+        self._paths.pop(name, None)
         self._loaded[name] = obj
         if name not in self._order:
             self._order.append(name)
         return obj
 
     def __getitem__(self, name: str) -> T:
-        load_entry_points()
+        self._load()
         if name in self._loaded:
             return self._loaded[name]
-        if name in self._builtins:
-            self._loaded[name] = import_object(self._builtins.pop(name))
+        if name in self._paths:
+            self._loaded[name] = import_object(self._paths.pop(name))
             return self._loaded[name]
         derived = self._derive(name) if self._derive is not None else None
         if derived is None:
@@ -100,8 +103,8 @@ class Registry(Generic[T]):
     def __iter__(self) -> Iterator[str]:
         """The names: built-ins as declared, registered ones in registration order, then the
         derived ones (whatever has been looked up: the order is stable)."""
-        load_entry_points()
-        names = self._names()
+        self._load()
+        names = list(self._order)
         if self._derived is not None:
             names += [n for n in self._derived() if n not in names]
         return iter(names)
@@ -109,8 +112,16 @@ class Registry(Generic[T]):
     def items(self) -> list[tuple[str, T]]:
         return [(name, self[name]) for name in self]
 
-    def _names(self) -> list[str]:
-        return list(self._order)
+    def _load(self) -> None:
+        """The plugins of the entry points, and the built-ins given as one mapping."""
+        if self._every is not None:
+            path, self._every = self._every, None
+            every = import_object(path)
+            for name, obj in (every() if callable(every) else every).items():
+                self._loaded.setdefault(name, obj)
+                if name not in self._order:
+                    self._order.append(name)
+        load_entry_points()
 
 
 _entry_points_loaded = False
@@ -167,29 +178,13 @@ def _method_of_regulariser(name: str) -> Any:
     return import_object("forgetting_bench.methods:method_of_regulariser")(name)
 
 
-regularisers: Registry[Any] = Registry(
-    "regulariser",
-    {
-        "l2": "forgetting_bench.regularisers.l2:L2",
-        "ewc": "forgetting_bench.regularisers.ewc:EWC",
-        "bc": "forgetting_bench.regularisers.bc:BehaviouralCloning",
-        "kl": "forgetting_bench.regularisers.kl_prior:KLToPrior",
-        "bcel": "forgetting_bench.regularisers.bcel:BCExpertLogLikelihood",
-    },
-)
-"""Regulariser classes (:class:`~forgetting_bench.regularisers.base.Regulariser` subclasses)."""
+regularisers: Registry[Any] = Registry("regulariser", "forgetting_bench.regularisers:builtins")
+"""Regulariser classes (:class:`~forgetting_bench.regularisers.base.Regulariser` subclasses):
+every one defined in a module of :mod:`forgetting_bench.regularisers`, by its ``name``."""
 
 methods: Registry[Any] = Registry(
     "method",
-    {
-        name: f"forgetting_bench.methods:{attribute}"
-        for name, attribute in (
-            ("finetune", "FINETUNE"),
-            ("scratch", "SCRATCH"),
-            ("l2", "L2"),
-            ("em", "EPISODIC_MEMORY"),
-        )
-    },
+    "forgetting_bench.methods:METHODS",
     derive=_method_of_regulariser,
     derived=_regulariser_names,
 )

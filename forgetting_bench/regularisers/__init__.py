@@ -1,8 +1,13 @@
 """Knowledge-retention regularisers (SPEC §2): a small base class, one module per method, and the
-plain-PyTorch penalty functions they are built on (:mod:`.functional`). They are registered, by
-the names a matrix uses, in :data:`forgetting_bench.registry.regularisers`."""
+plain-PyTorch penalty functions they are built on (:mod:`.functional`). Every regulariser
+defined in a module of this package is registered, by its ``name``, in
+:data:`forgetting_bench.registry.regularisers` (:func:`builtins`)."""
 
 from __future__ import annotations
+
+import importlib
+import inspect
+import pkgutil
 
 from forgetting_bench.regularisers.base import (
     NotStartedError,
@@ -51,3 +56,22 @@ __all__ = [
     "sb3_gaussian_params",
     "shared_parameters",
 ]
+
+
+def builtins() -> dict[str, type[Regulariser]]:
+    """Every concrete :class:`Regulariser` subclass that declares a ``name`` in a module of this
+    package, by that name: what the registry holds before any plugin (so a new built-in is its
+    module and its test, nothing else)."""
+    found: dict[str, type[Regulariser]] = {}
+    for info in pkgutil.iter_modules(__path__):
+        module = importlib.import_module(f"{__name__}.{info.name}")
+        for obj in vars(module).values():
+            if (
+                isinstance(obj, type)
+                and issubclass(obj, Regulariser)
+                and obj.__module__ == module.__name__
+                and "name" in vars(obj)
+                and not inspect.isabstract(obj)
+            ):
+                found[obj.name] = obj
+    return found
