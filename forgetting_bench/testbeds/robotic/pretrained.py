@@ -75,12 +75,18 @@ from forgetting_bench.testbeds.robotic.pretraining import (
 from forgetting_bench.testbeds.robotic.sequences import load_sequence
 from forgetting_bench.testbeds.stitched import StitchedEnv
 
-CODE = ("agents", "testbeds", "regularisers/base.py", "seeding.py")
+CODE = (
+    "agents", "regularisers/base.py", "seeding.py", "testbeds/stitched.py",
+    *(f"testbeds/robotic/{name}.py" for name in (
+        "env", "metaworld_stages", "sequences", "check", "pretraining", "pretrained",
+    )),
+)  # fmt: skip
 """The package code an artefact depends on (:func:`~forgetting_bench.provenance.code_fingerprint`
-of these is in its key): the agents (the networks, SAC, BC, this module), the testbeds (the
-stitched env, Meta-World stages, scripted experts), the regulariser base class that SAC's training
-step calls, and the seed derivation. Whole subpackages rather than single modules: a needless
-rebuild costs minutes, a stale artefact silently wrong results."""
+of these is in its key): the agents (the networks, SAC and PPO, the agent families), the
+regulariser base class that their training steps call, the seed derivation, the stitched env,
+the Meta-World stages and their scripted experts, and the pre-training code. Whole subpackages
+where a module would do: a needless rebuild costs minutes, a stale artefact silently wrong
+results."""
 
 PACKAGES = ("gymnasium", "metaworld", "mujoco", "numpy", "stable-baselines3", "torch")
 """The distributions whose versions shape an artefact's numbers (in its key)."""

@@ -101,7 +101,7 @@ class RoboticConfig:
     depth: int = 4
     """Layers of the CW trunk."""
     pretrain: Literal["bc", "sac", "bc+sac"] = "bc"
-    """How the pre-trained stages are learnt (see ``agents.pretrained``)."""
+    """How the pre-trained stages are learnt (see :mod:`.pretrained`)."""
     pretrain_episodes: int = 100
     """Noisy-expert episodes for BC pre-training."""
     pretrain_epochs: int = 100
