@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from scipy.special import expit
 
-from forgetting_bench.testbeds.apple.reinforce import AppleConfig, seed_streams, train_apple
 from forgetting_bench.testbeds.apple.env import AppleRetrievalEnv
+from forgetting_bench.testbeds.apple.reinforce import AppleConfig, seed_streams, train_apple
 
 # c = 0.5 is exact in float32, so the env's observations give the baseline the same logits as
 # the float64 vectorised code, hence the same actions.

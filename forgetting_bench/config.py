@@ -21,6 +21,7 @@ import functools
 import inspect
 import itertools
 import textwrap
+import tomllib
 import types
 import typing
 from collections.abc import Mapping
@@ -115,3 +116,17 @@ def require(condition: bool, message: str) -> None:
     """
     if not condition:
         raise ConfigError(message)
+
+
+def parse_toml(text: str, where: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    """The TOML ``text`` of a data file (``where`` names it in errors) as a table whose keys are
+    among ``keys``; :class:`ConfigError` for malformed TOML, :class:`UnknownNameError` for a
+    key that is not one of them."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"malformed TOML in {where}: {error}") from None
+    for key in raw:
+        if key not in keys:
+            raise UnknownNameError(f"key in {where}", key, list(keys))
+    return raw

@@ -151,7 +151,7 @@ def test_l1_is_a_method_with_its_arguments_as_parameters(monkeypatch) -> None:
     parameters = method.parameters()
     assert {name: p.default for name, p in parameters.items()} == {"coef": 1.0, "target": "actor"}
     assert parameters["coef"].doc == "λ, the weight of the penalty (per unit of parameter)."
-    assert method.description.startswith("Adds ``coef · Σ_i |θ_i − θ_pre,i|``")
+    assert method.description == registry.regularisers["l1"].summary  # its one-line summary
     (built,) = method.configure("l1", {"coef": 3}).regularisers()
     assert (type(built).__name__, built.coef) == ("L1", 3.0)
 

@@ -20,14 +20,13 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from forgetting_bench import registry
-from forgetting_bench.config import from_mapping, to_dict
+from forgetting_bench.config import from_mapping, parse_toml, to_dict
 from forgetting_bench.data import data_dir
 from forgetting_bench.errors import ConfigError, UnknownNameError
 from forgetting_bench.methods import MethodConfig
@@ -344,11 +343,7 @@ def _plugins(value: Any, matrix: str) -> tuple[str, ...]:
 
 def parse_matrix(text: str, name: str) -> Matrix:
     """Parse and validate the TOML text of a matrix called ``name`` (importing its plugins)."""
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"malformed TOML in matrix {name!r}: {error}") from None
-    _check_keys(raw, _MATRIX_KEYS, f"matrix {name!r}")
+    raw = parse_toml(text, f"matrix {name!r}", _MATRIX_KEYS)
     plugins = _plugins(raw.get("plugins", []), name)
     experiments = raw.get("experiment", [])
     if not isinstance(experiments, list) or not experiments:

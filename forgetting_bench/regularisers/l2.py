@@ -6,22 +6,14 @@ from collections.abc import Mapping
 from typing import Literal
 
 import torch
-from torch import nn
 from typing_extensions import override
 
-from forgetting_bench.regularisers.base import (
-    ParameterSelector,
-    PretrainData,
-    Regulariser,
-    check_keys,
-    shared_parameters,
-    strip_prefix,
-    verify_anchors,
-)
+from forgetting_bench.regularisers.anchored import AnchoredRegulariser
+from forgetting_bench.regularisers.base import ParameterSelector
 from forgetting_bench.regularisers.functional import l2_penalty
 
 
-class L2(Regulariser):
+class L2(AnchoredRegulariser):
     """Adds ``coef · Σ_i (θ_i − θ_pre,i)²`` over the protected parameters (SPEC §2).
 
     FPC default (Meta-World): actor ``coef = 2``, critic 0.
@@ -33,12 +25,7 @@ class L2(Regulariser):
             :func:`~forgetting_bench.regularisers.base.shared_parameters` (all but ``heads.*``,
             so every parameter of SB3's plain ``Actor``).
 
-    ``start`` keeps a detached copy of the selected parameters as the anchors θ_pre. The state is
-    ``anchor.<parameter name>`` for each; a strict load refuses other keys, and
-    :meth:`verify` (the first ``penalty`` after the load) refuses a state that lacks an anchor
-    for a parameter ``parameters`` selects or has one for a parameter the network does not
-    have. ``strict=False`` keeps the anchors it is given (parameters without one are then not
-    protected) and ignores other keys.
+    The anchors, the state and its loading: :class:`.anchored.AnchoredRegulariser`.
     """
 
     name = "l2"
@@ -50,38 +37,10 @@ class L2(Regulariser):
         target: Literal["actor", "critic"] = "actor",
         parameters: ParameterSelector | None = None,
     ) -> None:
-        super().__init__(coef, target)
-        self.parameters = parameters or shared_parameters
-        self._anchors: dict[str, torch.Tensor] | None = None
-        self._unverified = False  # a strict load whose anchors the network has not checked
+        super().__init__(coef, target, parameters)
 
     @override
-    def start(self, network: nn.Module, data: PretrainData | None) -> None:
-        self._anchors = {
-            name: param.detach().clone() for name, param in self.parameters(network).items()
-        }
-        self._unverified = False
-
-    @override
-    def penalty(self, network: nn.Module, observations: torch.Tensor) -> torch.Tensor:
-        if self._unverified:
-            self.verify(network)
-        anchors = self._started(self._anchors)
-        # Anchors name what is protected (chosen at start), so later freezing does not matter.
-        return self.coef * l2_penalty(dict(network.named_parameters()), anchors)
-
-    @override
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        anchors = self._anchors or {}
-        return {f"anchor.{name}": value for name, value in anchors.items()}
-
-    @override
-    def load_state_dict(self, state: Mapping[str, torch.Tensor], strict: bool = True) -> None:
-        check_keys(self, (), [key for key in state if not key.startswith("anchor.")], strict)
-        self._anchors = strip_prefix(state, "anchor.") if state else None
-        self._unverified = strict and self._anchors is not None
-
-    @override
-    def verify(self, network: nn.Module) -> None:
-        verify_anchors(self, self._started(self._anchors), self.parameters(network), network)
-        self._unverified = False
+    def distance(
+        self, params: Mapping[str, torch.Tensor], anchors: Mapping[str, torch.Tensor]
+    ) -> torch.Tensor:
+        return l2_penalty(params, anchors)

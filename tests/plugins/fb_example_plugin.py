@@ -22,21 +22,13 @@ from typing_extensions import override
 from forgetting_bench import registry
 from forgetting_bench.config import require
 from forgetting_bench.methods import MethodConfig
-from forgetting_bench.regularisers.base import (
-    PretrainData,
-    Regulariser,
-    check_keys,
-    device_of,
-    shared_parameters,
-    strip_prefix,
-    verify_anchors,
-)
+from forgetting_bench.regularisers.anchored import AnchoredRegulariser
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.testbeds import Testbed
 
 
-class L1(Regulariser):
+class L1(AnchoredRegulariser):
     """Adds ``coef · Σ_i |θ_i − θ_pre,i|`` over the protected parameters: a pull towards π_pre
     whose price per unit of distance does not fall as a parameter nears its anchor (unlike L2's),
     so a parameter the new task needs little moves not at all.
@@ -46,49 +38,22 @@ class L1(Regulariser):
         target: which network the agent passes, ``"actor"`` or ``"critic"``.
 
     The protected parameters are the network's shared trunk
-    (:func:`~forgetting_bench.regularisers.base.shared_parameters`). The state is
-    ``anchor.<parameter name>`` for each, as L2's.
+    (:func:`~forgetting_bench.regularisers.base.shared_parameters`); the anchors, the state
+    (``anchor.<parameter name>``) and its checks are L2's
+    (:class:`~forgetting_bench.regularisers.anchored.AnchoredRegulariser`).
     """
 
     name = "l1"
+    summary = "L1 towards the pre-trained parameters of the shared trunk"
 
     def __init__(self, coef: float = 1.0, target: Literal["actor", "critic"] = "actor") -> None:
         super().__init__(coef, target)
-        self._anchors: dict[str, torch.Tensor] | None = None
-        self._unverified = False  # a strict load whose anchors the network has not checked
 
     @override
-    def start(self, network: nn.Module, data: PretrainData | None) -> None:
-        self._anchors = {
-            name: param.detach().clone() for name, param in shared_parameters(network).items()
-        }
-        self._unverified = False
-
-    @override
-    def penalty(self, network: nn.Module, observations: torch.Tensor) -> torch.Tensor:
-        if self._unverified:
-            self.verify(network)
-        anchors = self._started(self._anchors)
-        params = dict(network.named_parameters())
-        total = torch.zeros((), device=device_of(network))
-        for name, anchor in anchors.items():
-            total = total + (params[name] - anchor).abs().sum()
-        return self.coef * total
-
-    @override
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        return {f"anchor.{name}": value for name, value in (self._anchors or {}).items()}
-
-    @override
-    def load_state_dict(self, state: Mapping[str, torch.Tensor], strict: bool = True) -> None:
-        check_keys(self, (), [key for key in state if not key.startswith("anchor.")], strict)
-        self._anchors = strip_prefix(state, "anchor.") if state else None
-        self._unverified = strict and self._anchors is not None
-
-    @override
-    def verify(self, network: nn.Module) -> None:
-        verify_anchors(self, self._started(self._anchors), shared_parameters(network), network)
-        self._unverified = False
+    def distance(
+        self, params: Mapping[str, torch.Tensor], anchors: Mapping[str, torch.Tensor]
+    ) -> torch.Tensor:
+        return torch.stack([(params[name] - a).abs().sum() for name, a in anchors.items()]).sum()
 
 
 registry.regularisers.register("l1", L1)

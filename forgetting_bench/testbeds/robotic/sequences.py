@@ -7,10 +7,10 @@ the pre-trained policy knows: a subset of ``stages``).
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from forgetting_bench.config import parse_toml
 from forgetting_bench.data import data_dir
 from forgetting_bench.errors import ConfigError, UnknownNameError
 from forgetting_bench.testbeds.robotic.metaworld_stages import check_task
@@ -44,13 +44,7 @@ def _string_list(value: object, key: str, where: str) -> tuple[str, ...]:
 
 def parse_sequence(text: str, where: str) -> TaskSequence:
     """Parse and validate the TOML text of a sequence file (``where`` names it in errors)."""
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"malformed TOML in {where}: {error}") from None
-    for key in raw:
-        if key not in _KEYS:
-            raise UnknownNameError(f"key in {where}", key, list(_KEYS))
+    raw = parse_toml(text, where, _KEYS)
     missing = [k for k in ("name", "version", "stages", "pretrained") if k not in raw]
     if missing:
         raise ConfigError(f"{where}: missing {', '.join(missing)}")
