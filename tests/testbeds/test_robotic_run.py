@@ -199,13 +199,16 @@ def test_a_method_s_parameters_reach_its_regularisers_from_the_registry() -> Non
     assert method("em", memory_size=7).memory_size == 7 and method("finetune").memory_size is None
 
 
-def test_robotic_cells_record_the_resolved_sequence() -> None:
+def test_robotic_cells_record_the_resolved_sequence_and_agent() -> None:
     (cell, *_) = load_matrix("main:smoke")[0].cells()
     sequence = load_sequence(cell.config.sequence)
-    assert cell.to_dict()["resolved"]["sequence"] == {
+    resolved = cell.to_dict()["resolved"]
+    assert resolved["sequence"] == {
         "name": sequence.name, "version": sequence.version,
         "stages": list(sequence.stages), "pretrained": list(sequence.pretrained),
     }  # fmt: skip
+    assert resolved["agent"]["algorithm"] == "RegularisedSAC"
+    assert resolved["agent"]["hyperparameters"]["learning_rate"] == 1e-3  # SPEC §3.1
     (toy, *_) = load_matrix("toy:smoke")[0].cells()
     assert "resolved" not in toy.to_dict()
 

@@ -164,13 +164,19 @@ def cache_dir() -> Path:
 
 def resolved(config: RoboticConfig) -> dict:
     """What the config's names stand for when the cell is made, recorded in its ``config.json``
-    (a report reads the stages from there, not from today's sequence files)."""
+    (a report reads the stages from there, not from today's sequence files): the sequence, and
+    the agent family's algorithm and hyperparameters."""
     sequence = load_sequence(config.sequence)
+    family = registry.families[config.agent]
     return {
         "sequence": {
             "name": sequence.name, "version": sequence.version,
             "stages": list(sequence.stages), "pretrained": list(sequence.pretrained),
-        }
+        },
+        "agent": {
+            "algorithm": family.algorithm.__name__,
+            "hyperparameters": dict(family.hyperparameters),
+        },
     }  # fmt: skip
 
 
