@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import os
 import signal
 import sys
 import threading
@@ -468,6 +469,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ForgettingBenchError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`list | head`): stop quietly, as cat does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
+        return 141
     except OSError as error:  # last resort: a path that cannot be read or written
         print(f"{PROG}: error: {_os_error(error)}", file=sys.stderr)
         return 2
