@@ -218,6 +218,12 @@ def test_a_matrix_runs_a_plugin_testbed_and_records_the_plugin(tmp_path: Path) -
     assert theta == pytest.approx({"finetune": 1.0, "scratch": 1.0, "l1": 0.5, "l2": 1 / 3})
     assert ran["finetune"]["metrics"]["pretrained_loss"].iloc[0] == 0.0
     assert ran["scratch"]["metrics"]["pretrained_loss"].iloc[0] > 0.0  # not from θ_pre
+    # The report imports the plugins its cells recorded, so the testbed's section is there.
+    done = cli("report", str(out), env=environment(tmp_path, PLUGINS))
+    assert done.returncode == 0, done.stderr
+    page = (out / "report" / "report.md").read_text()
+    assert "## Quadratic (an example plugin)" in page and "no report section" not in page
+    assert "| l2       |   0.333 |" in page
 
 
 @pytest.mark.parametrize(

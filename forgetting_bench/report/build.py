@@ -18,7 +18,7 @@ from pathlib import Path
 import markdown
 
 from forgetting_bench import registry
-from forgetting_bench.errors import RunDirectoryError
+from forgetting_bench.errors import ConfigError, RunDirectoryError
 from forgetting_bench.provenance import now
 from forgetting_bench.report.results import Results, load_results
 from forgetting_bench.storage import atomic_write_text
@@ -125,7 +125,21 @@ def _replace(staging: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def _load_plugins(results: Results) -> list[str]:
+    """Import the plugins the cells recorded (``config.json``'s ``plugins``: their testbeds'
+    sections); a warning for each that cannot be imported here."""
+    warnings = []
+    recorded = {p for config in results.configs.values() for p in config.get("plugins", [])}
+    for plugin in sorted(recorded):
+        try:
+            registry.load_plugins([plugin])
+        except ConfigError as error:
+            warnings.append(f"- warning: {error}; the cells that need it may lack their section")
+    return warnings
+
+
 def _write(results: Results, results_dir: Path, out: Path) -> None:
+    plugins = _load_plugins(results)
     sections, unreported = _sections(results, out)
     lines = [
         "# forgetting-bench report",
@@ -133,6 +147,7 @@ def _write(results: Results, results_dir: Path, out: Path) -> None:
         f"Results directory `{results_dir.name}`, built {now()}.",
         "",
         *_status(results, unreported),
+        *plugins,
         "",
         *sections,
     ]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -23,6 +24,7 @@ from forgetting_bench import registry
 from forgetting_bench.config import require
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.regularisers.anchored import AnchoredRegulariser
+from forgetting_bench.report.results import Results
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.testbeds import Testbed
@@ -137,6 +139,15 @@ def run_quadratic(config: QuadraticConfig, seed: int, method: MethodConfig) -> R
     return RunResult(metrics, summary)
 
 
+def quadratic_section(results: Results, out: Path) -> list[str]:
+    """The report's section: per method, the final θ and both losses, mean over seeds (a
+    section may also write tables and figures under ``out``, see ``report.page``)."""
+    runs = results.of("quadratic")
+    columns = {f"summary.{key}": key for key in ("theta", "loss", "pretrained_loss")}
+    table = runs.groupby("method")[list(columns)].mean().rename(columns=columns)
+    return ["## Quadratic (an example plugin)", "", table.to_markdown(floatfmt=".3f"), ""]
+
+
 registry.testbeds.register(
     "quadratic",
     Testbed(
@@ -144,5 +155,6 @@ registry.testbeds.register(
         QuadraticConfig,
         run_quadratic,
         methods=("finetune", "scratch", "l1", "l2"),
+        report=quadratic_section,
     ),
 )
