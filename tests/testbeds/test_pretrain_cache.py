@@ -33,8 +33,11 @@ def test_the_key_hashes_config_sequence_code_and_packages(monkeypatch: pytest.Mo
         "pretrained": list(drawer_pick.pretrained),
         "version": drawer_pick.version,
     }
-    assert inputs["code"]["modules"] == ["agents", "testbeds", "regularisers/base.py", "seeding.py"]
+    modules = inputs["code"]["modules"]
+    assert modules[:4] == ["agents", "regularisers/base.py", "seeding.py", "testbeds/stitched.py"]
+    assert "testbeds/robotic/pretraining.py" in modules and "testbeds/robotic/run.py" not in modules
     assert len(inputs["code"]["fingerprint"]) == 16
+    assert inputs["agent"]["hyperparameters"]["learning_rate"] == 1e-3  # the family's
     assert set(inputs["packages"]) == {
         "gymnasium", "metaworld", "mujoco", "numpy", "stable-baselines3", "torch",
     }  # fmt: skip
@@ -48,6 +51,7 @@ def test_the_key_hashes_config_sequence_code_and_packages(monkeypatch: pytest.Mo
         newer = dataclasses.replace(drawer_pick, version=drawer_pick.version + 1)
         patch.setattr(pretrained, "load_sequence", lambda name: newer)
         assert BC.key != key
+    assert dataclasses.replace(BC, agent="ppo").key != key  # another family's hyperparameters
     assert BC.key == key
 
 
