@@ -10,7 +10,7 @@ stitched env's changes (terminal on success, the bonus) are in, and evaluates it
 ``OUT/learnability.csv`` gets one row per evaluation (``task, seed, step, success``), a run's rows
 appended once it ends, so an interrupted measurement resumes: a rerun skips the (task, seed) pairs
 already there. ``OUT/learnability.md`` is the table: per task, each seed's steps to the target
-(``>N`` if never within the budget) and their median.
+(``>N`` if never within the budget, ``—`` if not run yet) and their median.
 
     python analysis/stage_learnability.py --out docs/results/learnability [--seeds 3]
 """
@@ -82,7 +82,9 @@ def table(rows: pd.DataFrame, target: float, budget: int) -> pd.DataFrame:
     out.columns = [f"seed {s}" for s in out.columns]
     out["median"] = runs["reached"].groupby("task").median()
     out = out.sort_values("median")
-    return out.map(lambda v: f">{budget}" if v == np.inf else f"{int(v):,}")
+    return out.map(
+        lambda v: "—" if np.isnan(v) else f">{budget:,}" if v == np.inf else f"{int(v):,}"
+    )  # — : a seed not run (yet)
 
 
 def main() -> None:
