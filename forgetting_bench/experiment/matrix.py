@@ -78,7 +78,7 @@ class Cell:
         plugins = tuple(data.get("plugins", ()))
         registry.load_plugins(plugins)
         bed = registry.testbeds[data["testbed"]]
-        method = _method(bed, data["testbed"], data["method"])
+        method = _method(bed, data["method"])
         configured = method.configure(data["method"], data.get("method_params", {}))
         return cls(
             data["testbed"],
@@ -109,7 +109,7 @@ class Cell:
         return f"{self.testbed}-{self.method}{slug}-s{self.seed}-{digest[:10]}".replace("/", "_")
 
 
-def _method(bed: Any, bed_name: str, name: str) -> Any:
+def _method(bed: Any, name: str) -> Any:
     """The registered method ``name``, if testbed ``bed`` runs it."""
     method = registry.methods[name]
     if not bed.supports(name):
@@ -290,7 +290,7 @@ def _experiment(raw: Any, index: int, matrix: str) -> Experiment:
     if not isinstance(methods, list) or not methods:
         raise ConfigError(f"{where}: methods must be a non-empty list, got {methods!r}")
     for method in methods:
-        _method(bed, raw["testbed"], method)
+        _method(bed, method)
     methods = tuple(methods)
     params, method_params = _check_params(raw["testbed"], raw.get("params", {}), methods, where)
     grid, method_grid = _check_params(raw["testbed"], raw.get("grid", {}), methods, where)

@@ -54,6 +54,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from stable_baselines3.common.policies import ActorCriticPolicy
 
 from forgetting_bench import registry
 from forgetting_bench.agents.families import SACFamily
@@ -239,7 +240,7 @@ def _new_agent(config: PretrainConfig, env: StitchedEnv) -> RegularisedAlgorithm
 
 def _policy(model: RegularisedAlgorithm) -> Any:
     """What BC fits and the evaluation plays: SAC's actor, or PPO's whole policy."""
-    return model.actor if hasattr(model, "actor") else model.policy
+    return model.policy if isinstance(model.policy, ActorCriticPolicy) else model.actor
 
 
 def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedAlgorithm, dict]:

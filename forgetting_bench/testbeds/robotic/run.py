@@ -442,8 +442,9 @@ def _cka(family: AgentFamily, prior, policy, probes: Probes, known: list[int]) -
     Q-value at π_pre's action)."""
     obs, actions = probes.observations, probes.prior_actions
     row = {}
+    currents = family.probes(policy)
     for name, (reference, forward) in family.probes(prior).items():
-        current = family.probes(policy)[name][0]
+        current = currents[name][0]
         cka = cka_per_layer(
             reference, current, lambda net, f=forward: f(net, obs, actions), ACTIVATIONS
         )
