@@ -49,7 +49,7 @@ def test_list_shows_sequences_methods_and_presets(capsys: pytest.CaptureFixture[
     assert "apple" in out and "finetune" in out and "scratch" in out
     assert "toy:full" in out and "toy:smoke" in out
     presets = {line.split()[0]: line for line in out.splitlines() if line.startswith("    main:")}
-    assert "(default)" in presets["main:quick"] and "(default)" not in presets["main:paper"]
+    assert "(default)" in presets["main:laptop"] and "(default)" not in presets["main:quick"]
 
 
 def test_mdp_json_holds_the_final_theta_and_value(capsys: pytest.CaptureFixture[str]) -> None:
@@ -110,7 +110,7 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
         (["run", "toy", "--out", "{out}", "--workers", "0"], "must be >= 1, got 0"),
         (
             ["run", "main:quick", "--out", "{out}", "--methods", "finetune,nope"],
-            "unknown method 'nope' in this matrix; known: bc, em, l2, ewc, scratch, finetune",
+            "unknown method 'nope' in this matrix; known: bc, em, kl, l2, ewc, scratch, finetune",
         ),
         (["run", "toy", "--out", "{out}", "--seeds", "20"], "unknown seed '20' in this matrix"),
         (["run", "toy", "--out", "{out}", "--executor", "dask"], "invalid choice: 'dask'"),
@@ -124,7 +124,7 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
         (["mdp", "--lr", "-1"], "lr must be > 0"),
         (["report", "{out}"], "not a results directory"),
         (["frobnicate"], "invalid choice: 'frobnicate'"),
-        (["check", "mian"], "unknown sequence 'mian'; known: alt, drawer-pick"),
+        (["check", "mian"], "unknown sequence 'mian'; known: alt, drawer-close-push-wall, drawer-pick"),
         (["check", "main", "--noise", "-1"], "invalid --noise -1.0; valid: a number >= 0"),
         (["check", "main", "--episodes", "0"], "must be >= 1, got 0"),
     ],

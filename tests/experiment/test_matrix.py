@@ -140,7 +140,7 @@ def test_the_toy_matrix_covers_both_sweeps() -> None:
 
 
 FPC_MATRICES = {  # FPC's Meta-World experiments (SPEC §4): matrix -> what it sweeps
-    "main": ("method", {"scratch", "finetune", "l2", "ewc", "bc", "em"}),
+    "main": ("method", {"scratch", "finetune", "l2", "ewc", "bc", "em", "kl"}),
     "prefix": ("sequence", {"prefix-1", "prefix-2", "prefix-3", "prefix-4"}),
     "network-size": ("width", {256, 512, 1024}),
     "bc-memory": ("bc.memory_size", {100, 1_000, 10_000}),  # a method's parameter
@@ -152,8 +152,9 @@ FPC_MATRICES = {  # FPC's Meta-World experiments (SPEC §4): matrix -> what it s
 @pytest.mark.parametrize("name", sorted(FPC_MATRICES))
 def test_the_fpc_matrices_have_smoke_quick_and_paper_presets(name: str) -> None:
     matrix, default = load_matrix(name)
-    # A bare `run NAME` must not start FPC's scale (120 cells x 2M steps for main).
-    assert default == "quick" and {"smoke", "quick", "paper"} <= set(matrix.presets)
+    # A bare `run NAME` must not start FPC's scale (140 cells x 2M steps for main).
+    assert default == ("laptop" if name == "main" else "quick")
+    assert {"smoke", "quick", "paper"} <= set(matrix.presets)
     key, swept = FPC_MATRICES[name]
     paper = matrix.cells("paper")
     method, _, parameter = key.rpartition(".")

@@ -68,6 +68,17 @@ def test_sac_pretraining_goes_on_across_evaluations(tmp_path: Path) -> None:
     assert pretrain(config, tmp_path).summary["sac_steps"] == 600  # a random actor never succeeds
 
 
+def test_bc_then_the_critic_fit_records_its_cost_and_its_check(tmp_path: Path) -> None:
+    config = PretrainConfig(**{**TINY.__dict__, "method": "bc+critic", "critic_episodes": 1,
+                               "critic_epochs": 2})  # fmt: skip
+    summary = pretrain(config, tmp_path).summary
+    assert summary["sac_steps"] == 0 and set(summary["seconds"]) == {"bc", "critic"}
+    assert summary["critic_fit"]["transitions"] >= 1
+    assert summary["critic"]["n"] >= 1 and -1 <= summary["critic"]["pearson"] <= 1
+    with pytest.raises(ConfigError, match="invalid pretrain method='bc\\+critic' for agent 'ppo'"):
+        PretrainConfig(**{**config.__dict__, "agent": "ppo"})
+
+
 def test_an_incomplete_artefact_is_redone_and_bad_ones_refused(cache: Path, tmp_path: Path) -> None:
     other = PretrainConfig(**{**TINY.__dict__, "method": "bc", "seed": 1})
     (cache / other.key).mkdir()

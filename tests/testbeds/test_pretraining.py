@@ -106,3 +106,64 @@ def test_a_corrupt_transitions_file_is_one_clear_error(tmp_path) -> None:
     path.write_bytes(b"garbage")
     with pytest.raises(CheckpointError, match="cannot read transitions"):
         Transitions.load(path)
+
+
+def _episodes_of(model: SAC, env, seeds: list[int]):
+    from forgetting_bench.testbeds.robotic.pretraining import collect_transitions
+
+    return collect_transitions(env, lambda obs: model.predict(obs, deterministic=False)[0], seeds)
+
+
+@pytest.fixture(scope="module")
+def cloned(env, data) -> SAC:
+    model = SAC(
+        CWSACPolicy, env, seed=0, device="cpu", learning_rate=1e-3,  # SPEC §3.1's
+        policy_kwargs=dict(one_hot_start=env.one_hot_slice.start, n_heads=env.one_hot_size,
+                           width=64, depth=2),
+    )  # fmt: skip
+    behavioural_cloning(model.actor, data, epochs=10, batch_size=64, lr=1e-3)
+    return model
+
+
+def test_soft_returns_are_the_discounted_rewards_minus_the_later_entropy_terms(env, cloned) -> None:
+    from forgetting_bench.testbeds.robotic.pretraining import soft_returns
+
+    episodes = _episodes_of(cloned, env, [11, 12])
+    assert episodes.terminals[-1] and episodes.terminals.sum() == 2  # FPC: every episode ends so
+    with torch.no_grad():
+        mean, log_std, _ = cloned.actor.get_action_dist_params(
+            torch.as_tensor(episodes.observations)
+        )
+        log_prob = cloned.actor.action_dist.proba_distribution(mean, log_std).log_prob(
+            torch.as_tensor(episodes.actions)
+        ).numpy()  # fmt: skip
+    alpha, gamma = float(torch.exp(cloned.log_ent_coef)), cloned.gamma
+    end = int(np.flatnonzero(episodes.terminals)[0])  # the first episode: steps 0..end
+    for t in (0, end // 2, end):
+        k = np.arange(end - t + 1)
+        rewards = episodes.rewards[t : end + 1]
+        entropy = -alpha * log_prob[t + 1 : end + 1]
+        expected = np.sum(gamma**k * rewards) + np.sum(gamma ** k[1:] * entropy)
+        assert soft_returns(cloned, episodes)[t] == pytest.approx(expected, rel=1e-5)
+    # The second episode's returns do not reach back into the first.
+    assert soft_returns(cloned, episodes)[end] == pytest.approx(episodes.rewards[end])
+
+
+def test_the_critic_fit_learns_the_returns_of_held_out_episodes(env, cloned) -> None:
+    import copy
+
+    from forgetting_bench.testbeds.robotic.pretraining import critic_check, fit_critic
+
+    model = copy.deepcopy(cloned)
+    train, held_out = _episodes_of(model, env, [1, 2, 3, 4]), _episodes_of(model, env, [5, 6])
+    before = critic_check(model, held_out)
+    actor = copy.deepcopy(model.actor.state_dict())
+    history = fit_critic(model, train, epochs=50, seed=0)
+    after = critic_check(model, held_out)
+    assert len(history) == 50 and history[-1] < 0.2 * history[0]
+    assert after["relative_error"] < 0.5 < before["relative_error"]
+    assert after["pearson"] > 0.5 and after["n"] == len(held_out)
+    for name, value in model.actor.state_dict().items():  # the actor is held fixed
+        torch.testing.assert_close(value, actor[name])
+    for mine, target in zip(model.critic.parameters(), model.critic_target.parameters()):
+        torch.testing.assert_close(mine, target)

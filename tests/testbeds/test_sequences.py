@@ -65,11 +65,16 @@ def load_error(tmp_path: Path, text: str, stem: str = "good") -> ConfigError:
 # --- the shipped files ------------------------------------------------------------------------
 
 
-def test_the_nine_sequences_of_the_spec_and_the_quick_one_are_shipped() -> None:
-    expected = {*SPEC_TABLE, "prefix-1", "prefix-2", "prefix-3", "prefix-4", "hammer-push-wall"}
+def test_the_nine_sequences_of_the_spec_and_the_cpu_sized_ones_are_shipped() -> None:
+    cpu_sized = {"hammer-push-wall", "drawer-close-push-wall"}
+    expected = {*SPEC_TABLE, "prefix-1", "prefix-2", "prefix-3", "prefix-4", *cpu_sized}
     assert set(shipped_sequences()) == expected
     quick = load_sequence("hammer-push-wall")  # the quick presets': one unknown stage first
     assert (quick.stages, quick.pretrained) == (("hammer-v3", "push-wall-v3"), ("push-wall-v3",))
+    laptop = load_sequence("drawer-close-push-wall")  # a CLOSE stage SAC learns alone, first
+    assert (laptop.stages, laptop.pretrained) == (
+        ("drawer-close-v3", "push-wall-v3"), ("push-wall-v3",)
+    )  # fmt: skip
 
 
 @pytest.mark.parametrize("name", sorted(shipped_sequences()))
@@ -123,7 +128,7 @@ def test_unknown_sequence_name_lists_the_known_ones() -> None:
         load_sequence("mian")
     message = str(caught.value)
     assert "'mian'" in message
-    assert "known: alt, drawer-pick, hammer-push-wall, known-first, known-middle, main" in message
+    assert "known: alt, drawer-close-push-wall, drawer-pick, hammer-push-wall, known-first, known-middle, main" in message
 
 
 def test_a_missing_file_is_a_config_error(tmp_path: Path) -> None:

@@ -8,10 +8,18 @@ the same pre-training reuses one model. Methods (SPEC §1.3, issue 4):
   random);
 - ``sac``: SAC on the pre-trained stages, evaluated every ``eval_every`` steps, until each
   stage's success reaches ``target_success`` or ``sac_steps`` run out;
-- ``bc+sac``: BC, then SAC from it (which also trains the critic).
+- ``bc+sac``: BC, then SAC from it (which also trains the critic);
+- ``bc+critic``: BC, then the critic trained to the BC policy (:func:`~.pretraining.fit_critic`:
+  Monte-Carlo policy evaluation, regressed onto the soft returns of ``critic_episodes`` of its
+  episodes for ``critic_epochs`` passes): a pre-trained actor *and* a critic that knows its
+  values on the pre-trained stages, as FPC's SAC pre-training gives, in a minute.
+
+For a SAC agent the summary's ``critic`` says how well the critic predicts the Monte-Carlo
+returns of π_pre on the retained episodes (:func:`~.pretraining.critic_check`), which it was
+not trained on: about 0 correlation for ``bc``'s random critic.
 
 The agent is the config's family (``agent``): ``sac`` (the CW multi-head network, every method
-above) or ``ppo`` (SB3's MLP actor-critic, ``bc`` only: its value network stays random).
+above) or ``ppo`` (SB3's MLP actor-critic, ``bc`` only: its value network stays random)
 
 The key (:meth:`PretrainConfig.key`) hashes what shapes the artefact
 (:meth:`PretrainConfig.key_inputs`): the config, the sequence it names as loaded now (stages,
@@ -29,8 +37,9 @@ The cache directory::
       model.zip             the agent (SB3 zip of RegularisedSAC or RegularisedPPO)
       transitions.npz       states of the pre-trained stages visited by the pre-trained policy,
                             with the expert's labels: what BC, EWC and episodic memory retain
-      summary.json          per-stage success, SAC steps, BC loss, wall time, and the key with
-                            its inputs (``key``, ``key_inputs``)
+      summary.json          per-stage success, SAC steps, BC loss, the critic's check, wall
+                            time (``wall_seconds``, and per phase ``seconds``), and the key
+                            with its inputs (``key``, ``key_inputs``)
       COMPLETE              the manifest (size and SHA-256) of the four files above
     .<key>.lock             held by the one process building <key>; others wait, then use it
     .<key>.<pid>.partial/   a build in progress (a killed builder's is removed by the next)
@@ -71,6 +80,8 @@ from forgetting_bench.testbeds.robotic.pretraining import (
     behavioural_cloning,
     collect_expert_data,
     collect_transitions,
+    critic_check,
+    fit_critic,
     stage_success,
 )
 from forgetting_bench.testbeds.robotic.sequences import load_sequence
@@ -100,9 +111,15 @@ SEED_PURPOSES = {
     "bits (named for SAC, the first agent: renaming it would change the numbers)",
     "pretrain/evaluation": "the reset seed of each evaluation episode (fresh at every evaluation)",
     "pretrain/retained-episodes": "the reset seed of each episode whose transitions are kept",
+    "pretrain/critic-episodes": "the reset seed of each episode of the BC policy the critic is "
+    "fitted on (bc+critic)",
+    "pretrain/critic-batches": "the order of the critic fit's minibatches (bc+critic)",
 }
 """The :func:`~forgetting_bench.seeding.derive_seed` purposes of a pre-training (stable names:
 renaming one changes the numbers)."""
+
+METHODS = ("bc", "sac", "bc+sac", "bc+critic")
+"""The pre-training methods (:attr:`PretrainConfig.method`)."""
 
 FILES = ("config.json", "model.zip", "summary.json", "transitions.npz")
 """The files of an artefact that ``COMPLETE`` vouches for."""
@@ -116,8 +133,8 @@ class PretrainConfig:
     """The sequence whose ``pretrained`` stages are learnt (one-hot of the whole sequence)."""
     agent: str = "sac"
     """The agent family: ``sac`` (the CW network) or ``ppo`` (SB3's MLP actor-critic)."""
-    method: Literal["bc", "sac", "bc+sac"] = "bc"
-    """BC from the scripted experts, SAC, or BC then SAC."""
+    method: Literal["bc", "sac", "bc+sac", "bc+critic"] = "bc"
+    """BC from the scripted experts, SAC, BC then SAC, or BC then the critic fitted to it."""
     width: int = 256
     """Width of the CW trunk."""
     depth: int = 4
@@ -130,6 +147,10 @@ class PretrainConfig:
     """Passes of BC over its data."""
     sac_steps: int = 200_000
     """The most SAC environment steps (``sac`` and ``bc+sac``)."""
+    critic_episodes: int = 100
+    """Episodes of the BC policy the critic is fitted on (``bc+critic``)."""
+    critic_epochs: int = 20
+    """Passes of the critic fit over its episodes (``bc+critic``)."""
     target_success: float = 0.9
     """SAC stops once every pre-trained stage reaches this success (evaluated on its own)."""
     eval_every: int = 10_000
@@ -144,15 +165,15 @@ class PretrainConfig:
     def __post_init__(self) -> None:
         load_sequence(self.sequence)
         require(
-            self.method in ("bc", "sac", "bc+sac"),
-            f"invalid method={self.method!r}; valid: bc, sac, bc+sac",
+            self.method in METHODS, f"invalid method={self.method!r}; valid: {', '.join(METHODS)}"
         )
         require(
             self.method == "bc" or isinstance(registry.families[self.agent], SACFamily),
             f"invalid pretrain method={self.method!r} for agent {self.agent!r}; valid: bc (SAC "
-            "pre-training needs a SAC agent)",
+            "pre-training and the critic fit need a SAC agent)",
         )
-        counts = ("width", "depth", "expert_episodes", "bc_epochs", "eval_every", "eval_episodes")
+        counts = ("width", "depth", "expert_episodes", "bc_epochs", "eval_every", "eval_episodes",
+                  "critic_episodes", "critic_epochs")  # fmt: skip
         for name in (*counts, "retained_episodes"):
             require(
                 getattr(self, name) >= 1, f"invalid {name}={getattr(self, name)!r}; valid: >= 1"
@@ -238,6 +259,11 @@ def _new_agent(config: PretrainConfig, env: StitchedEnv) -> RegularisedAlgorithm
     )
 
 
+def _sample(model: RegularisedAlgorithm, obs: np.ndarray) -> np.ndarray:
+    """An action of ``model``'s stochastic policy."""
+    return model.predict(obs, deterministic=False)[0]
+
+
 def _policy(model: RegularisedAlgorithm) -> Any:
     """What BC fits and the evaluation plays: SAC's actor, or PPO's whole policy."""
     return model.policy if isinstance(model.policy, ActorCriticPolicy) else model.actor
@@ -245,7 +271,14 @@ def _policy(model: RegularisedAlgorithm) -> Any:
 
 def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedAlgorithm, dict]:
     model = _new_agent(config, env)
-    summary: dict = {"sac_steps": 0}
+    summary: dict = {"sac_steps": 0, "seconds": {}}
+    clock = time.perf_counter()
+
+    def phase(name: str) -> None:
+        nonlocal clock
+        summary["seconds"][name] = round(time.perf_counter() - clock, 1)
+        clock = time.perf_counter()
+
     if "bc" in config.method:
         data = collect_expert_data(
             env,
@@ -256,6 +289,15 @@ def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedAlgorit
         summary["bc_final_loss"] = behavioural_cloning(
             _policy(model), data, config.bc_epochs, seed=config.seeds("pretrain/bc-batches", 1)[0]
         )[-1]
+        phase("bc")
+    if config.method == "bc+critic":
+        seeds = config.seeds("pretrain/critic-episodes", config.critic_episodes)
+        own = collect_transitions(env, functools.partial(_sample, model), seeds)
+        losses = fit_critic(
+            model, own, config.critic_epochs, seed=config.seeds("pretrain/critic-batches", 1)[0]
+        )
+        summary["critic_fit"] = {"transitions": len(own), "final_loss": losses[-1]}
+        phase("critic")
     # Evaluation has its own env: training's keeps its current episode between learn() calls.
     eval_env = make_robotic_sequence(config.sequence, stages="pretrained")
     evaluations = 0
@@ -273,6 +315,7 @@ def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedAlgorit
             model.learn(steps, reset_num_timesteps=False)
             summary["sac_steps"] += steps
             success = evaluate()
+        phase("sac")
     summary["stage_success"] = dict(zip(env.stage_names, success, strict=True))
     return model, summary
 
@@ -320,11 +363,11 @@ def _build(config: PretrainConfig, out: Path) -> None:
     model, summary = _train(config, env)
     model.save(out / "model.zip")
 
-    def act(obs: np.ndarray) -> np.ndarray:
-        return model.predict(obs, deterministic=False)[0]
-
     seeds = config.seeds("pretrain/retained-episodes", config.retained_episodes)
-    collect_transitions(env, act, seeds).save(out / "transitions.npz")
+    retained = collect_transitions(env, functools.partial(_sample, model), seeds)
+    retained.save(out / "transitions.npz")
+    if isinstance(registry.families[config.agent], SACFamily):
+        summary["critic"] = critic_check(model, retained)
     summary["wall_seconds"] = round(time.perf_counter() - start, 1)
     summary["key"], summary["key_inputs"] = _digest(inputs), inputs
     atomic_write_json(out / "config.json", asdict(config))

@@ -4,7 +4,9 @@ BC here fits the *deterministic* action tanh(μ(s)) to the clean expert action b
 (SPEC §1.3: the experts' actions often saturate at ±1, which a tanh-Gaussian NLL fits poorly),
 on states visited with action noise (so the data covers the expert's own mistakes), and fits
 the log-std separately: a Gaussian NLL of the regression residual with μ and the trunk held
-fixed. BC leaves the critic untrained.
+fixed. BC leaves the critic untrained; :func:`fit_critic` then trains a SAC agent's critic to
+the BC policy (SAC's own critic update with the actor held fixed), and :func:`critic_check`
+measures how well a critic predicts the Monte-Carlo returns of its actor.
 
 Every function that plays episodes takes one seed per episode (``seeds``), so that a caller
 derives each from its run's seed (:func:`forgetting_bench.seeding.derive_seed`) instead of
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from stable_baselines3 import SAC
 from stable_baselines3.common.policies import ActorCriticPolicy
 from torch.nn import functional as F
 
@@ -179,6 +182,88 @@ def behavioural_cloning(
         history.append(float(np.mean(losses)))
     policy.set_training_mode(False)
     return history
+
+
+def fit_critic(
+    model: SAC, data: Transitions, epochs: int = 20, batch_size: int = 128, seed: int = 0
+) -> list[float]:
+    """Train ``model``'s critic (in place) to its actor: Monte-Carlo policy evaluation, each twin
+    critic regressed onto :func:`soft_returns` of ``data`` (whole episodes of that actor) for
+    ``epochs`` passes; the target critic is then set to the critic. With the actor and α as they
+    are, this is the Q that SAC's critic update converges to for that actor (its policy
+    evaluation step), reached by regression rather than by bootstrapping, which needs tens of
+    thousands of updates to carry the success bonus back through an episode. Return the
+    mean loss of each epoch."""
+    generator = torch.Generator().manual_seed(seed)
+    device = model.device
+    obs = torch.as_tensor(data.observations, device=device)
+    actions = torch.as_tensor(data.actions, device=device)
+    returns = torch.as_tensor(soft_returns(model, data), dtype=torch.float32, device=device)
+    model.policy.set_training_mode(True)
+    history = []
+    for _ in range(epochs):
+        order = torch.randperm(len(obs), generator=generator)
+        losses = []
+        for start in range(0, len(obs), batch_size):
+            idx = order[start : start + batch_size]
+            q = model.critic(obs[idx], actions[idx])
+            loss = 0.5 * sum(F.mse_loss(qi[:, 0], returns[idx]) for qi in q)
+            model.critic.optimizer.zero_grad()
+            loss.backward()
+            model.critic.optimizer.step()
+            losses.append(loss.item())
+        history.append(float(np.mean(losses)))
+    model.critic_target.load_state_dict(model.critic.state_dict())
+    model.policy.set_training_mode(False)
+    return history
+
+
+def _alpha(model: SAC) -> float:
+    """SAC's entropy coefficient α as its next update would use it."""
+    if model.log_ent_coef is not None:
+        return float(torch.exp(model.log_ent_coef.detach()))
+    return float(model.ent_coef_tensor)
+
+
+def soft_returns(model: SAC, data: Transitions) -> np.ndarray:
+    """The Monte-Carlo soft return of every transition of ``data`` (whole episodes of
+    ``model``'s actor, in order): ``G_t = r_t + γ(1 − d_t)(G_{t+1} − α log π(a_{t+1}|s_{t+1}))``,
+    the quantity SAC's critic estimates, with the agent's γ and current α. FPC's stitched env
+    ends every episode as ``terminated`` (success or time limit), so no return is cut short."""
+    with torch.no_grad():
+        mean, log_std, _ = model.actor.get_action_dist_params(torch.as_tensor(data.observations))
+        distribution = model.actor.action_dist.proba_distribution(mean, log_std)
+        log_prob = distribution.log_prob(torch.as_tensor(data.actions)).numpy()
+    alpha, gamma = _alpha(model), model.gamma
+    returns = np.zeros(len(data), np.float64)
+    after = 0.0  # G_{t+1} − α log π(a_{t+1}|s_{t+1}), of the step after t
+    for t in reversed(range(len(data))):
+        if data.terminals[t]:
+            after = 0.0
+        returns[t] = data.rewards[t] + gamma * after
+        after = returns[t] - alpha * float(log_prob[t])
+    return returns
+
+
+def critic_check(model: SAC, data: Transitions) -> dict[str, float]:
+    """How well ``model``'s critic predicts the returns of its actor on ``data`` (whole episodes
+    of that actor, not trained on): ``min_i Q_i(s_t, a_t)``, the value SAC's actor follows,
+    against :func:`soft_returns`.
+
+    Returns ``pearson`` (correlation over all transitions), ``relative_error``
+    (mean |Q − G| / mean |G|), the means ``q_mean`` and ``return_mean``, and ``n``.
+    """
+    obs, actions = torch.as_tensor(data.observations), torch.as_tensor(data.actions)
+    with torch.no_grad():
+        q = torch.cat(model.critic(obs, actions), dim=1).min(dim=1)[0].numpy()
+    returns = soft_returns(model, data)
+    return {
+        "pearson": float(np.corrcoef(q, returns)[0, 1]),
+        "relative_error": float(np.abs(q - returns).mean() / np.abs(returns).mean()),
+        "q_mean": float(q.mean()),
+        "return_mean": float(returns.mean()),
+        "n": len(data),
+    }
 
 
 def stage_success(

@@ -73,6 +73,7 @@ SCRATCH_IGNORES = frozenset({
     "reset_last_layer",  # a fine-tuning option of the pre-trained agent
     "coef", "memory",  # what cells recorded as params before methods had their own
     "pretrain", "pretrain_episodes", "pretrain_epochs", "pretrain_sac_steps",  # probes only
+    "pretrain_critic_epochs",
     "probe_states",
 })  # fmt: skip
 """The parameters that a ``scratch`` run's success does not depend on: a setting that differs
@@ -100,14 +101,17 @@ class RoboticConfig:
     """Width of the CW trunk (pre-training uses the same network)."""
     depth: int = 4
     """Layers of the CW trunk."""
-    pretrain: Literal["bc", "sac", "bc+sac"] = "bc"
+    pretrain: Literal["bc", "sac", "bc+sac", "bc+critic"] = "bc"
     """How the pre-trained stages are learnt (see :mod:`.pretrained`)."""
     pretrain_episodes: int = 100
-    """Noisy-expert episodes for BC pre-training."""
+    """Noisy-expert episodes for BC pre-training, and episodes of the BC policy for the critic
+    fit (``bc+critic``)."""
     pretrain_epochs: int = 100
     """BC epochs."""
     pretrain_sac_steps: int = 200_000
     """The most SAC pre-training steps (``sac``, ``bc+sac``)."""
+    pretrain_critic_epochs: int = 20
+    """Passes of the critic fit (``bc+critic``)."""
     reset_last_layer: Literal["none", "actor+critic", "actor"] = "none"
     """Re-initialise the output heads before fine-tuning, after the regularisers have captured
     π_pre (FPC Fig. 13 resets the policy's and the critics' last layer: ``actor+critic``)."""
@@ -152,7 +156,8 @@ class RoboticConfig:
             sequence=self.sequence, agent=self.agent, method=self.pretrain, width=self.width,
             depth=self.depth,
             expert_episodes=self.pretrain_episodes, bc_epochs=self.pretrain_epochs,
-            sac_steps=self.pretrain_sac_steps, seed=seed,
+            sac_steps=self.pretrain_sac_steps, critic_episodes=self.pretrain_episodes,
+            critic_epochs=self.pretrain_critic_epochs, seed=seed,
         )  # fmt: skip
 
 
