@@ -10,7 +10,8 @@ stitched env's changes (terminal on success, the bonus) are in, and evaluates it
 ``OUT/learnability.csv`` gets one row per evaluation (``task, seed, step, success``), a run's rows
 appended once it ends, so an interrupted measurement resumes: a rerun skips the (task, seed) pairs
 already there. ``OUT/learnability.md`` is the table: per task, each seed's steps to the target
-(``>N`` if never within the budget, ``—`` if not run yet) and their median.
+(``>N`` if never within the budget, ``—`` if not run yet), their median, and the best success
+any evaluation reached.
 
     python analysis/stage_learnability.py --out docs/results/learnability [--seeds 3]
 """
@@ -73,18 +74,19 @@ def _run(job: tuple[str, int, argparse.Namespace]) -> tuple[list[dict], float]:
 
 
 def table(rows: pd.DataFrame, target: float, budget: int) -> pd.DataFrame:
-    """Per task: each seed's first step with success >= ``target`` (inf if none) and the
-    median over seeds."""
+    """Per task: each seed's first step with success >= ``target`` (inf if none), the median
+    over seeds, and the best success of any evaluation of any seed."""
     reached = rows[rows["success"] >= target].groupby(["task", "seed"])["step"].min()
     runs = rows.groupby(["task", "seed"])["step"].max().rename("last").to_frame()
     runs["reached"] = reached.reindex(runs.index).fillna(np.inf)
     out = runs["reached"].unstack("seed")
     out.columns = [f"seed {s}" for s in out.columns]
     out["median"] = runs["reached"].groupby("task").median()
-    out = out.sort_values("median")
-    return out.map(
+    out = out.sort_values("median").map(
         lambda v: "—" if np.isnan(v) else f">{budget:,}" if v == np.inf else f"{int(v):,}"
     )  # — : a seed not run (yet)
+    out["best success"] = rows.groupby("task")["success"].max().map("{:.1f}".format)
+    return out
 
 
 def main() -> None:

@@ -126,27 +126,29 @@ def cloned(env, data) -> SAC:
 
 
 def test_soft_returns_are_the_discounted_rewards_minus_the_later_entropy_terms(env, cloned) -> None:
+    import dataclasses
+
     from forgetting_bench.testbeds.robotic.pretraining import soft_returns
 
     episodes = _episodes_of(cloned, env, [11, 12])
     assert episodes.terminals[-1] and episodes.terminals.sum() == 2  # FPC: every episode ends so
-    with torch.no_grad():
-        mean, log_std, _ = cloned.actor.get_action_dist_params(
-            torch.as_tensor(episodes.observations)
-        )
-        log_prob = cloned.actor.action_dist.proba_distribution(mean, log_std).log_prob(
-            torch.as_tensor(episodes.actions)
-        ).numpy()  # fmt: skip
-    alpha, gamma = float(torch.exp(cloned.log_ent_coef)), cloned.gamma
+    returns = soft_returns(cloned, episodes)
     end = int(np.flatnonzero(episodes.terminals)[0])  # the first episode: steps 0..end
-    for t in (0, end // 2, end):
-        k = np.arange(end - t + 1)
-        rewards = episodes.rewards[t : end + 1]
-        entropy = -alpha * log_prob[t + 1 : end + 1]
-        expected = np.sum(gamma**k * rewards) + np.sum(gamma ** k[1:] * entropy)
-        assert soft_returns(cloned, episodes)[t] == pytest.approx(expected, rel=1e-5)
-    # The second episode's returns do not reach back into the first.
-    assert soft_returns(cloned, episodes)[end] == pytest.approx(episodes.rewards[end])
+    assert returns[end] == pytest.approx(episodes.rewards[end])  # no reach into the next episode
+    # G_t = sum_k γ^k r_{t+k} − α sum_{k>=1} γ^k H_{t+k}, where H_s = E[log π(·|s)]: recover the
+    # entropy terms from consecutive returns, and compare them with a direct estimate.
+    alpha, gamma = float(torch.exp(cloned.log_ent_coef)), cloned.gamma
+    implied = (returns[:end] - episodes.rewards[:end]) / gamma - returns[1 : end + 1]
+    with torch.no_grad():
+        obs = torch.as_tensor(episodes.observations[1 : end + 1]).repeat(200, 1)
+        log_prob = cloned.actor.action_log_prob(obs)[1].view(200, -1).mean(0).numpy()
+    np.testing.assert_allclose(implied, -alpha * log_prob, atol=2 * alpha)  # 8 vs 200 samples
+    # The recorded actions do not enter (their density, through atanh, breaks near ±1) ...
+    near_one = dataclasses.replace(episodes, actions=np.full_like(episodes.actions, 1 - 1e-7))
+    np.testing.assert_array_equal(soft_returns(cloned, near_one), returns)
+    # ... and the estimate is reproducible, whatever the caller's generator has done.
+    torch.rand(3)
+    np.testing.assert_array_equal(soft_returns(cloned, episodes), returns)
 
 
 def test_the_critic_fit_learns_the_returns_of_held_out_episodes(env, cloned) -> None:

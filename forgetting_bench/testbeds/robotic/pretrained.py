@@ -19,7 +19,7 @@ returns of π_pre on the retained episodes (:func:`~.pretraining.critic_check`),
 not trained on: about 0 correlation for ``bc``'s random critic.
 
 The agent is the config's family (``agent``): ``sac`` (the CW multi-head network, every method
-above) or ``ppo`` (SB3's MLP actor-critic, ``bc`` only: its value network stays random)
+above) or ``ppo`` (SB3's MLP actor-critic, ``bc`` only: its value network stays random).
 
 The key (:meth:`PretrainConfig.key`) hashes what shapes the artefact
 (:meth:`PretrainConfig.key_inputs`): the config, the sequence it names as loaded now (stages,

@@ -5,8 +5,8 @@ BC here fits the *deterministic* action tanh(μ(s)) to the clean expert action b
 on states visited with action noise (so the data covers the expert's own mistakes), and fits
 the log-std separately: a Gaussian NLL of the regression residual with μ and the trunk held
 fixed. BC leaves the critic untrained; :func:`fit_critic` then trains a SAC agent's critic to
-the BC policy (SAC's own critic update with the actor held fixed), and :func:`critic_check`
-measures how well a critic predicts the Monte-Carlo returns of its actor.
+the BC policy (Monte-Carlo policy evaluation on the policy's own episodes), and
+:func:`critic_check` measures how well a critic predicts the returns of its actor.
 
 Every function that plays episodes takes one seed per episode (``seeds``), so that a caller
 derives each from its run's seed (:func:`forgetting_bench.seeding.derive_seed`) instead of
@@ -225,23 +225,31 @@ def _alpha(model: SAC) -> float:
     return float(model.ent_coef_tensor)
 
 
-def soft_returns(model: SAC, data: Transitions) -> np.ndarray:
+def soft_returns(model: SAC, data: Transitions, samples: int = 8, seed: int = 0) -> np.ndarray:
     """The Monte-Carlo soft return of every transition of ``data`` (whole episodes of
-    ``model``'s actor, in order): ``G_t = r_t + γ(1 − d_t)(G_{t+1} − α log π(a_{t+1}|s_{t+1}))``,
+    ``model``'s actor, in order): ``G_t = r_t + γ(1 − d_t)(G_{t+1} − α E_{a∼π}[log π(a|s_{t+1})])``,
     the quantity SAC's critic estimates, with the agent's γ and current α. FPC's stitched env
-    ends every episode as ``terminated`` (success or time limit), so no return is cut short."""
-    with torch.no_grad():
-        mean, log_std, _ = model.actor.get_action_dist_params(torch.as_tensor(data.observations))
-        distribution = model.actor.action_dist.proba_distribution(mean, log_std)
-        log_prob = distribution.log_prob(torch.as_tensor(data.actions)).numpy()
+    ends every episode as ``terminated`` (success or time limit), so no return is cut short.
+
+    The entropy term is the mean log-density of ``samples`` fresh actions per state (drawn with
+    torch's generator seeded ``seed``, the caller's stream left as it was), as SAC's own target
+    draws its ``a'``: the density of the *recorded* action needs ``atanh`` of it, which for an
+    action within float32 rounding of ±1 is off by up to 10⁴ nats (measured on a BC policy's
+    episodes), and one such step corrupts every return before it.
+    """
+    obs = torch.as_tensor(data.observations, device=model.device)
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        _, log_prob = model.actor.action_log_prob(obs.repeat(samples, 1))
+    entropy_term = log_prob.view(samples, len(obs)).mean(0).cpu().numpy()
     alpha, gamma = _alpha(model), model.gamma
     returns = np.zeros(len(data), np.float64)
-    after = 0.0  # G_{t+1} − α log π(a_{t+1}|s_{t+1}), of the step after t
+    after = 0.0  # G_{t+1} − α E[log π(·|s_{t+1})], of the step after t
     for t in reversed(range(len(data))):
         if data.terminals[t]:
             after = 0.0
         returns[t] = data.rewards[t] + gamma * after
-        after = returns[t] - alpha * float(log_prob[t])
+        after = returns[t] - alpha * float(entropy_term[t])
     return returns
 
 
