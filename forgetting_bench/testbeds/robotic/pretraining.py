@@ -159,28 +159,39 @@ def behavioural_cloning(
     """Fit ``policy`` (in place) to ``data``: a regression of its mean action on the expert's,
     with its log-std fitted as a Gaussian NLL of the residual; return the mean regression loss
     of each epoch. A PPO policy's value network is left as it is."""
-    generator = torch.Generator().manual_seed(seed)
     obs = torch.as_tensor(data.observations, device=policy.device)
     target = torch.as_tensor(data.expert_actions, device=policy.device)
     fitted = SB3PolicyPath(policy) if isinstance(policy, ActorCriticPolicy) else policy
     optimizer = torch.optim.Adam(fitted.parameters(), lr=lr)
+
+    def step(idx: torch.Tensor) -> float:
+        action, log_std = _action_and_spread(policy, obs[idx])
+        regression = F.mse_loss(action, target[idx])
+        residual = (target[idx] - action.detach()).square()
+        spread = (log_std + residual / (2 * torch.exp(2 * log_std))).mean()
+        optimizer.zero_grad()
+        (regression + spread).backward()
+        optimizer.step()
+        return regression.item()
+
     policy.set_training_mode(True)
+    history = _epochs(len(obs), epochs, batch_size, seed, step)
+    policy.set_training_mode(False)
+    return history
+
+
+def _epochs(
+    n: int, epochs: int, batch_size: int, seed: int, step: Callable[[torch.Tensor], float]
+) -> list[float]:
+    """``epochs`` passes over ``n`` examples in minibatches of ``batch_size``, shuffled by a
+    generator seeded ``seed``; ``step(indices)`` trains on one minibatch and returns its loss.
+    Return the mean loss of each pass."""
+    generator = torch.Generator().manual_seed(seed)
     history = []
     for _ in range(epochs):
-        order = torch.randperm(len(obs), generator=generator)
-        losses = []
-        for start in range(0, len(obs), batch_size):
-            idx = order[start : start + batch_size]
-            action, log_std = _action_and_spread(policy, obs[idx])
-            regression = F.mse_loss(action, target[idx])
-            residual = (target[idx] - action.detach()).square()
-            spread = (log_std + residual / (2 * torch.exp(2 * log_std))).mean()
-            optimizer.zero_grad()
-            (regression + spread).backward()
-            optimizer.step()
-            losses.append(regression.item())
+        order = torch.randperm(n, generator=generator)
+        losses = [step(order[start : start + batch_size]) for start in range(0, n, batch_size)]
         history.append(float(np.mean(losses)))
-    policy.set_training_mode(False)
     return history
 
 
@@ -194,25 +205,21 @@ def fit_critic(
     evaluation step), reached by regression rather than by bootstrapping, which needs tens of
     thousands of updates to carry the success bonus back through an episode. Return the
     mean loss of each epoch."""
-    generator = torch.Generator().manual_seed(seed)
     device = model.device
     obs = torch.as_tensor(data.observations, device=device)
     actions = torch.as_tensor(data.actions, device=device)
     returns = torch.as_tensor(soft_returns(model, data), dtype=torch.float32, device=device)
+
+    def step(idx: torch.Tensor) -> float:
+        q = model.critic(obs[idx], actions[idx])
+        loss = 0.5 * sum(F.mse_loss(qi[:, 0], returns[idx]) for qi in q)
+        model.critic.optimizer.zero_grad()
+        loss.backward()
+        model.critic.optimizer.step()
+        return loss.item()
+
     model.policy.set_training_mode(True)
-    history = []
-    for _ in range(epochs):
-        order = torch.randperm(len(obs), generator=generator)
-        losses = []
-        for start in range(0, len(obs), batch_size):
-            idx = order[start : start + batch_size]
-            q = model.critic(obs[idx], actions[idx])
-            loss = 0.5 * sum(F.mse_loss(qi[:, 0], returns[idx]) for qi in q)
-            model.critic.optimizer.zero_grad()
-            loss.backward()
-            model.critic.optimizer.step()
-            losses.append(loss.item())
-        history.append(float(np.mean(losses)))
+    history = _epochs(len(obs), epochs, batch_size, seed, step)
     model.critic_target.load_state_dict(model.critic.state_dict())
     model.policy.set_training_mode(False)
     return history
