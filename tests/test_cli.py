@@ -124,7 +124,10 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
         (["mdp", "--lr", "-1"], "lr must be > 0"),
         (["report", "{out}"], "not a results directory"),
         (["frobnicate"], "invalid choice: 'frobnicate'"),
-        (["check", "mian"], "unknown sequence 'mian'; known: alt, drawer-close-push-wall, drawer-pick"),
+        (
+            ["check", "mian"],
+            "unknown sequence 'mian'; known: alt, drawer-close-push-wall, drawer-pick",
+        ),
         (["check", "main", "--noise", "-1"], "invalid --noise -1.0; valid: a number >= 0"),
         (["check", "main", "--episodes", "0"], "must be >= 1, got 0"),
     ],

@@ -20,7 +20,7 @@ package = pathlib.Path(forgetting_bench.__file__).resolve()
 assert package.is_relative_to(site), package
 for name in ("sequences", "baselines"):
     assert data_dir(name).resolve() == site / "forgetting_bench" / "_data" / name, data_dir(name)
-assert len(shipped_sequences()) == 10
+assert len(shipped_sequences()) == 11
 assert load_sequence("main").pretrained == ("peg-unplug-side-v3", "push-wall-v3")
 print(len(load_matrix("toy")[0].cells()), len(load_matrix("main")[0].cells("smoke")))
 """

@@ -25,7 +25,7 @@ PARAMS = {
     "steps": 600,
     "eval_every": 100,
 }
-PPO = {"agent": "ppo", "steps": 640, "eval_every": 128, "n_steps": 64}  # two rollouts a chunk
+PPO = {"agent": "ppo", "pretrain": "bc", "steps": 640, "eval_every": 128, "n_steps": 64}  # BC only
 
 
 def _matrix(path: Path, params: dict, method: str) -> Path:

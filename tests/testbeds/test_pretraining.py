@@ -167,5 +167,7 @@ def test_the_critic_fit_learns_the_returns_of_held_out_episodes(env, cloned) -> 
     assert after["pearson"] > 0.5 and after["n"] == len(held_out)
     for name, value in model.actor.state_dict().items():  # the actor is held fixed
         torch.testing.assert_close(value, actor[name])
-    for mine, target in zip(model.critic.parameters(), model.critic_target.parameters()):
+    for mine, target in zip(
+        model.critic.parameters(), model.critic_target.parameters(), strict=True
+    ):
         torch.testing.assert_close(mine, target)

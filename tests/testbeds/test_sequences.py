@@ -128,7 +128,8 @@ def test_unknown_sequence_name_lists_the_known_ones() -> None:
         load_sequence("mian")
     message = str(caught.value)
     assert "'mian'" in message
-    assert "known: alt, drawer-close-push-wall, drawer-pick, hammer-push-wall, known-first, known-middle, main" in message
+    known = "alt, drawer-close-push-wall, drawer-pick, hammer-push-wall, known-first, known-middle"
+    assert f"known: {known}, main" in message
 
 
 def test_a_missing_file_is_a_config_error(tmp_path: Path) -> None:
