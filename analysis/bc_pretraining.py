@@ -51,7 +51,12 @@ def main() -> None:
         CWSACPolicy, env, seed=args.seed, device="cpu",
         policy_kwargs=dict(one_hot_start=env.one_hot_slice.start, n_heads=env.one_hot_size),
     )  # fmt: skip
-    losses = behavioural_cloning(model.actor, data, seed=config.seeds("pretrain/bc-batches", 1)[0])
+    losses = behavioural_cloning(
+        model.actor,
+        data.observations,
+        data.expert_actions,
+        seed=config.seeds("pretrain/bc-batches", 1)[0],
+    )
     cloned = time.perf_counter()
     rates = stage_success(model.actor, env, config.seeds("pretrain/evaluation", args.eval_episodes))
     done = time.perf_counter()

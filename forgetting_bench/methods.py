@@ -90,8 +90,13 @@ class Method:
     """One way of fine-tuning (FPC's FT, scratch, the retention methods), declared as data."""
 
     description: str
-    start: Literal["pretrained", "scratch"] = "pretrained"
-    """Fine-tuning starts from π_pre, or from a fresh agent (the forward-transfer baseline)."""
+    start: Literal["pretrained", "scratch", "play"] = "pretrained"
+    """Fine-tuning starts from π_pre, from a fresh agent (the forward-transfer baseline), or
+    (``play``) from models pre-trained on task-agnostic play data: PTGM's frozen skills and goal
+    prior, under a high-level agent (a testbed that has play data runs it, SPEC §3.3)."""
+    options: tuple[Parameter, ...] = ()
+    """The method's own parameters (PTGM's number of goals, say), beside its regularisers':
+    data for the testbed that runs it."""
     regularisers: tuple[Uses, ...] = ()
     """What is added to the losses. One whose ``coef`` is 0 is left out (not built at all)."""
     memory: int | None = None
@@ -100,7 +105,7 @@ class Method:
 
     def parameters(self) -> dict[str, Parameter]:
         """Every parameter, by name."""
-        found = [p for uses in self.regularisers for p in uses.parameters()]
+        found = [*self.options, *(p for uses in self.regularisers for p in uses.parameters())]
         if self.memory is not None:
             found.append(Parameter("memory_size", int, self.memory, MEMORY_DOC))
         by_name = {p.name: p for p in found}
@@ -148,6 +153,11 @@ class MethodConfig:
         return self.method.start == "scratch"
 
     @property
+    def from_play(self) -> bool:
+        """It runs on models pre-trained on play data (PTGM), not on π_pre."""
+        return self.method.start == "play"
+
+    @property
     def memory_size(self) -> int | None:
         """The protected transitions of episodic memory; None without it."""
         return self.params["memory_size"] if self.method.memory is not None else None
@@ -182,7 +192,40 @@ EPISODIC_MEMORY = Method(
     "episodic memory: protected pre-training transitions in the replay buffer", memory=10_000
 )
 
-METHODS = {"finetune": FINETUNE, "scratch": SCRATCH, "l2": L2, "em": EPISODIC_MEMORY}
+PTGM = Method(
+    "PTGM: a high-level agent choosing goals for frozen play-data skills, pulled towards the "
+    "goal prior (SPEC §3.3)",
+    start="play",
+    options=(
+        Parameter("n_clusters", int, 50, "N, the high level's goals (PTGM Kitchen: 50)"),
+        Parameter("k", int, 20, "low-level steps per high-level action (PTGM Kitchen: 20)"),
+        Parameter(
+            "clustering", bool, True,
+            "false: the high level outputs a continuous goal (standardised units) and has no "
+            "prior (the no-clustering ablation)",
+        ),
+        Parameter(
+            "prior", bool, True,
+            "false: no pull towards the goal prior, α = 0 (the no-prior ablation)",
+        ),
+        Parameter(
+            "init_from_prior", bool, True,
+            "start the high-level policy as the goal prior (false: a fresh policy)",
+        ),
+        Parameter(
+            "target_kl", float, 5.0,
+            "δ, nats: the KL(π_θ ‖ π_ψ) that SAC's automatic α holds the high level to",
+        ),
+        Parameter(
+            "kl_coef", float, 0.05,
+            "α of the PPO high level, reward units per nat of KL(π_ψ ‖ π_θ) (PTGM Minecraft)",
+        ),
+    ),
+)  # fmt: skip
+
+METHODS = {
+    "finetune": FINETUNE, "scratch": SCRATCH, "l2": L2, "em": EPISODIC_MEMORY, "ptgm": PTGM,
+}  # fmt: skip
 """The built-in methods beside those of the regularisers (:data:`forgetting_bench.registry.methods`
 reads this; a new one is added here)."""
 
@@ -225,7 +268,7 @@ def markdown_tables() -> str:
     this): what each does, then every parameter with its type, default and meaning."""
     lines = ["| method | starts from | what fine-tuning adds |", "|---|---|---|"]
     for name, method in registry.methods.items():
-        start = "π_pre" if method.start == "pretrained" else "scratch"
+        start = {"pretrained": "π_pre", "scratch": "scratch", "play": "play data"}[method.start]
         lines.append(f"| `{name}` | {start} | {method.description} |")
     lines += ["", "| parameter (`params.<method>.<name>`) | type | default | meaning |",
               "|---|---|---|---|"]  # fmt: skip

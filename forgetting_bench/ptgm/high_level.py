@@ -23,6 +23,7 @@ from typing import Any, Literal, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from torch import nn
 
@@ -30,14 +31,10 @@ from forgetting_bench.agents.discrete_sac import DiscreteSAC
 from forgetting_bench.agents.prior_ppo import PriorKLPPO
 from forgetting_bench.config import require
 from forgetting_bench.ptgm.data import PlayData
-from forgetting_bench.ptgm.goals import SAMPLE, GoalClusters, GoalSpace, cluster_goals
-from forgetting_bench.ptgm.low_level import (
-    GoalConditionedPolicy,
-    LowLevelConfig,
-    LowLevelResult,
-    train_low_level,
-)
-from forgetting_bench.ptgm.prior import PriorConfig, PriorResult, train_prior
+from forgetting_bench.ptgm.goals import SAMPLE, GoalSpace
+from forgetting_bench.ptgm.low_level import GoalConditionedPolicy, LowLevelConfig
+from forgetting_bench.ptgm.models import PTGMModels, train_models
+from forgetting_bench.ptgm.prior import PriorConfig
 from forgetting_bench.seeding import derive_seed
 
 
@@ -108,6 +105,8 @@ class HighLevelEnv(gym.Wrapper[np.ndarray, Any, np.ndarray, np.ndarray], abc.ABC
         require(k >= 1, f"invalid k={k!r}; valid: >= 1 (low-level steps per action)")
         self.low_level, self.k, self.deterministic = low_level, k, deterministic
         self._obs: np.ndarray | None = None
+        self.total_low_level_steps = 0
+        """Low-level steps taken since the env was made (a learner's environment steps)."""
 
     @abc.abstractmethod
     def goal_of(self, action: Any) -> np.ndarray:
@@ -129,6 +128,7 @@ class HighLevelEnv(gym.Wrapper[np.ndarray, Any, np.ndarray, np.ndarray], abc.ABC
             low_action = self.low_level.act(self._obs, goal, self.deterministic, self.np_random)
             obs, reward, terminated, truncated, info = self.env.step(low_action)
             steps += 1
+            self.total_low_level_steps += 1
             total += float(reward)
             successes += bool(info.get("stage_success", False))
             self._obs = obs
@@ -239,6 +239,12 @@ class HighLevelConfig:
     net_arch: tuple[int, ...] = (128,) * 5
     """Hidden widths of the prior and of the agent's networks (PTGM Kitchen: five of 128);
     ``prior.net_arch`` must equal it when ``init_from_prior``."""
+    clustering: bool = True
+    """False: no goal clusters and no prior; the high level outputs a goal in standardised
+    units (:class:`ContinuousGoalEnv`) and is SB3's SAC or PPO (the "no clustering" ablation)."""
+    use_prior: bool = True
+    """False: α = 0, no pull towards the prior (DiscreteSAC with a fixed ``ent_coef`` of 0,
+    PriorKLPPO with ``kl_coef`` 0; the KL is still logged): the "no prior" ablation."""
     init_from_prior: bool = True
     """Start the high-level policy as the prior (PTGM's default)."""
     target_kl: float | None = TARGET_KL
@@ -281,22 +287,44 @@ class PTGMHighLevel:
     """Everything :func:`build_high_level` made."""
 
     config: HighLevelConfig
-    goal_space: GoalSpace
-    clusters: GoalClusters
-    low_level: LowLevelResult
-    prior: PriorResult
-    env: ClusterGoalEnv
+    models: PTGMModels
+    """The goal space, clusters, frozen low-level policy and prior."""
+    env: HighLevelEnv
     """The high-level env the agent trains on."""
     agent: BaseAlgorithm
-    """DiscreteSAC or PriorKLPPO, not yet trained."""
+    """DiscreteSAC or PriorKLPPO (SAC or PPO without clustering), not yet trained."""
+
+
+def train_high_level_models(
+    data: PlayData, config: HighLevelConfig, goal_space: GoalSpace
+) -> PTGMModels:
+    """The models ``config`` asks for, trained on ``data`` (:func:`.models.train_models`)."""
+    c = config
+    return train_models(
+        data, goal_space, c.n_clusters if c.clustering else None, c.low_level, c.prior, c.seed,
+        c.cluster_sample,
+    )  # fmt: skip
+
+
+def high_level_env(models: PTGMModels, env: gym.Env, config: HighLevelConfig) -> HighLevelEnv:
+    """The high-level MDP around ``env``: :class:`ClusterGoalEnv` of the models' cluster goals,
+    or without clustering :class:`ContinuousGoalEnv` in the goals' standardised units."""
+    c, low = config, models.low_level
+    if models.clusters is None:
+        return ContinuousGoalEnv(
+            env, low, models.goal_mean, models.goal_scale, c.k, c.deterministic_low_level
+        )
+    return ClusterGoalEnv(env, low, models.clusters.goals, c.k, c.deterministic_low_level)
 
 
 def make_agent(
-    config: HighLevelConfig, env: gym.Env, prior: nn.Module, **agent_kwargs: Any
+    config: HighLevelConfig, env: gym.Env, prior: nn.Module | None, **agent_kwargs: Any
 ) -> BaseAlgorithm:
     """The high-level agent of ``config.agent`` on ``env``, regularised towards ``prior``
-    (``(B, obs_dim)`` -> ``(B, N)`` logits) and started from it if ``config.init_from_prior``;
-    ``agent_kwargs`` override :data:`AGENT_DEFAULTS` (and the seed)."""
+    (``(B, obs_dim)`` -> ``(B, N)`` logits) unless ``config.use_prior`` is False, and started
+    from it if ``config.init_from_prior``; without clustering (a ``Box`` action, no prior) SB3's
+    SAC or PPO with the same networks. ``agent_kwargs`` override :data:`AGENT_DEFAULTS` (and the
+    seed)."""
     c = config
     hidden = list(c.net_arch)
     kwargs: dict[str, Any] = {
@@ -304,17 +332,23 @@ def make_agent(
         "seed": derive_seed(c.seed, "ptgm/high-level/agent") % 2**32,
         **agent_kwargs,
     }
+    sac_networks = {"net_arch": hidden, "activation_fn": nn.ReLU}
+    ppo_networks = {"net_arch": {"pi": hidden, "vf": hidden}, "activation_fn": nn.ReLU}
+    if isinstance(env.action_space, gym.spaces.Box):
+        if c.agent == "sac":
+            return SAC("MlpPolicy", env, policy_kwargs=sac_networks, **kwargs)
+        return PPO("MlpPolicy", env, policy_kwargs=ppo_networks, **kwargs)
+    assert prior is not None, "a discrete high level needs the goal prior"
     if c.agent == "sac":
+        if not c.use_prior:
+            kwargs["ent_coef"] = 0.0  # α = 0: no soft term at all
         return DiscreteSAC(
-            "MlpPolicy", env, prior=prior, target_kl=c.target_kl,
-            init_actor_from_prior=c.init_from_prior,
-            policy_kwargs={"net_arch": hidden, "activation_fn": nn.ReLU}, **kwargs,
+            "MlpPolicy", env, prior=prior, target_kl=c.target_kl if c.use_prior else None,
+            init_actor_from_prior=c.init_from_prior, policy_kwargs=sac_networks, **kwargs,
         )  # fmt: skip
     return PriorKLPPO(
-        "MlpPolicy", env, prior=prior, kl_coef=c.kl_coef,
-        init_actor_from_prior=c.init_from_prior,
-        policy_kwargs={"net_arch": {"pi": hidden, "vf": hidden}, "activation_fn": nn.ReLU},
-        **kwargs,
+        "MlpPolicy", env, prior=prior, kl_coef=c.kl_coef if c.use_prior else 0.0,
+        init_actor_from_prior=c.init_from_prior, policy_kwargs=ppo_networks, **kwargs,
     )  # fmt: skip
 
 
@@ -326,17 +360,13 @@ def build_high_level(
     **agent_kwargs: Any,
 ) -> PTGMHighLevel:
     """PTGM's high level on ``env`` (the downstream env, e.g. ``make_robotic_sequence(name)``
-    of the play data's sequence) from its play data ``data``: the goal space (``goal_space``,
-    default ``GoalSpace.of(data)``), N goal clusters of the data's goals, the low-level policy,
-    the goal prior, the :class:`ClusterGoalEnv` around ``env``, and the agent (:func:`make_agent`;
+    of the play data's sequence) from its play data ``data``: the models
+    (:func:`train_high_level_models`: the goal space ``goal_space``, default
+    ``GoalSpace.of(data)``, N goal clusters of the data's goals, the low-level policy, the goal
+    prior), the high-level env (:func:`high_level_env`) and the agent (:func:`make_agent`;
     ``agent_kwargs`` override :data:`AGENT_DEFAULTS`)."""
-    c = config
     space = goal_space if goal_space is not None else GoalSpace.of(data)
-    clusters = cluster_goals(
-        space.extract(data.next_observations), c.n_clusters, c.seed, c.cluster_sample
-    )
-    low = train_low_level(data, space, c.low_level)
-    prior = train_prior(data, space, clusters, c.prior)
-    high_env = ClusterGoalEnv(env, low.policy, clusters.goals, c.k, c.deterministic_low_level)
-    agent = make_agent(c, high_env, prior.prior, **agent_kwargs)
-    return PTGMHighLevel(c, space, clusters, low, prior, high_env, agent)
+    models = train_high_level_models(data, config, space)
+    high_env = high_level_env(models, env, config)
+    agent = make_agent(config, high_env, models.prior, **agent_kwargs)
+    return PTGMHighLevel(config, models, high_env, agent)

@@ -103,7 +103,7 @@ class GoalConditionedPolicy(nn.Module):
         ignore_goal: bool = False,
     ) -> None:
         super().__init__()
-        self.ignore_goal = ignore_goal
+        self.ignore_goal, self.hidden = ignore_goal, tuple(hidden)
         for name, dim in (("obs", obs_dim), ("goal", goal_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_scale", torch.ones(dim))

@@ -110,8 +110,8 @@ class Recorder(KVWriter):
 def test_an_action_runs_k_low_level_steps_towards_its_cluster_goal_and_sums_their_rewards(
     high: PTGMHighLevel, robotic_play: PlayData, robotic_env: StitchedEnv
 ) -> None:
-    low = RecordingPolicy(high.low_level.policy)
-    env = ClusterGoalEnv(robotic_env, low, high.clusters.goals, k=K)  # type: ignore[arg-type]
+    low = RecordingPolicy(high.models.low_level)
+    env = ClusterGoalEnv(robotic_env, low, high.models.clusters.goals, k=K)  # type: ignore[arg-type]
     assert env.action_space == gym.spaces.Discrete(N)
     assert env.observation_space == robotic_env.observation_space
     env.reset(seed=3)
@@ -119,10 +119,14 @@ def test_an_action_runs_k_low_level_steps_towards_its_cluster_goal_and_sums_thei
     steps = [env.step(a) for a in actions]
     # The goals the low-level policy was conditioned on: each action's cluster goal, k times,
     # and each cluster goal is a real state of the data.
-    np.testing.assert_array_equal(np.array(low.goals), high.clusters.goals[np.repeat(actions, K)])
     np.testing.assert_array_equal(
-        high.clusters.goals,
-        high.goal_space.extract(robotic_play.next_observations[high.clusters.indices]),
+        np.array(low.goals), high.models.clusters.goals[np.repeat(actions, K)]
+    )
+    np.testing.assert_array_equal(
+        high.models.clusters.goals,
+        high.models.goal_space.extract(
+            robotic_play.next_observations[high.models.clusters.indices]
+        ),
     )
     # A manual replay with the same seed: the same states, the summed rewards bit for bit.
     obs, _ = robotic_env.reset(seed=3)
@@ -130,13 +134,13 @@ def test_an_action_runs_k_low_level_steps_towards_its_cluster_goal_and_sums_thei
         total = 0.0
         for _ in range(K):
             obs, r, *_ = robotic_env.step(
-                high.low_level.policy.act(obs, high.clusters.goals[action])
+                high.models.low_level.act(obs, high.models.clusters.goals[action])
             )
             total += float(r)
         assert reward == total == info["low_level_reward"] and total > 0
         assert info["low_level_steps"] == K and not (terminated or truncated)
         np.testing.assert_array_equal(high_obs, obs)
-        np.testing.assert_array_equal(info["goal"], high.clusters.goals[action])
+        np.testing.assert_array_equal(info["goal"], high.models.clusters.goals[action])
         assert {"stage", "stages_solved", "score", "success", "stage_successes"} <= set(info)
 
 
@@ -171,21 +175,25 @@ def test_the_episode_ends_mid_action_with_fewer_steps_and_stage_successes_are_co
 def test_the_high_level_envs_pass_gymnasiums_checker(
     high: PTGMHighLevel, robotic_env: StitchedEnv
 ) -> None:
-    low = high.low_level.policy
-    check_env(ClusterGoalEnv(robotic_env, low, high.clusters.goals, k=2), skip_render_check=True)
-    continuous = ContinuousGoalEnv(robotic_env, low, high.clusters.mean, high.clusters.scale, k=2)
+    low = high.models.low_level
+    check_env(
+        ClusterGoalEnv(robotic_env, low, high.models.clusters.goals, k=2), skip_render_check=True
+    )
+    continuous = ContinuousGoalEnv(
+        robotic_env, low, high.models.clusters.mean, high.models.clusters.scale, k=2
+    )
     check_env(continuous, skip_render_check=True)
 
 
 def test_a_continuous_action_is_a_goal_in_standardised_units(
     high: PTGMHighLevel, robotic_env: StitchedEnv
 ) -> None:
-    low = RecordingPolicy(high.low_level.policy)
-    mean, scale = high.clusters.mean, high.clusters.scale
+    low = RecordingPolicy(high.models.low_level)
+    mean, scale = high.models.clusters.mean, high.models.clusters.scale
     env = ContinuousGoalEnv(robotic_env, low, mean, scale, k=2)  # type: ignore[arg-type]
-    assert env.action_space.shape == (high.goal_space.dim,) and env.action_space.high[0] == 3
+    assert env.action_space.shape == (high.models.goal_space.dim,) and env.action_space.high[0] == 3
     env.reset(seed=0)
-    z = np.linspace(-1, 1, high.goal_space.dim).astype(np.float32)
+    z = np.linspace(-1, 1, high.models.goal_space.dim).astype(np.float32)
     env.step(np.zeros_like(z))
     env.step(z)
     env.step(10 * z)  # clipped to ±3
@@ -203,7 +211,7 @@ def test_discrete_sac_starts_from_the_prior_trains_on_the_high_level_and_logs_it
         np.stack([high.env.reset(seed=s)[0] for s in range(4)]), dtype=torch.float32
     )
     with torch.no_grad():
-        torch.testing.assert_close(model.actor.logits(obs), high.prior.prior(obs))
+        torch.testing.assert_close(model.actor.logits(obs), high.models.prior(obs))
     recorder = Recorder()
     model.set_logger(Logger(None, [recorder]))
     model.learn(300, log_interval=1)
@@ -226,7 +234,7 @@ def _rollout(model: PPO) -> Any:
 def test_the_ppo_intrinsic_reward_is_exactly_minus_alpha_times_the_kl_to_the_prior(
     high: PTGMHighLevel,
 ) -> None:
-    prior = high.prior.prior
+    prior = high.models.prior
     common = {"seed": 1, "policy_kwargs": PPO_POLICY, **SMALL_PPO}
     upstream = _rollout(PPO("MlpPolicy", high.env, **common))
     plain = _rollout(PriorKLPPO("MlpPolicy", high.env, prior=prior, kl_coef=0.0, **common))
@@ -260,7 +268,7 @@ def test_ppo_with_no_kl_trains_bit_identically_to_upstream_and_logs_the_kl(
 ) -> None:
     common = {"seed": 2, "policy_kwargs": PPO_POLICY, **SMALL_PPO}
     upstream = PPO("MlpPolicy", high.env, **common).learn(32)
-    ours = PriorKLPPO("MlpPolicy", high.env, prior=high.prior.prior, kl_coef=0.0, **common)
+    ours = PriorKLPPO("MlpPolicy", high.env, prior=high.models.prior, kl_coef=0.0, **common)
     recorder = Recorder()
     ours.set_logger(Logger(None, [recorder]))
     ours.learn(32, log_interval=1)
@@ -274,13 +282,13 @@ def test_ppo_with_no_kl_trains_bit_identically_to_upstream_and_logs_the_kl(
 
 def test_ppo_starts_from_the_prior_and_saves_it(high: PTGMHighLevel, tmp_path: Any) -> None:
     config = dataclasses.replace(TINY, agent="ppo")
-    model = make_agent(config, high.env, high.prior.prior, **SMALL_PPO)
+    model = make_agent(config, high.env, high.models.prior, **SMALL_PPO)
     assert isinstance(model, PriorKLPPO) and model.kl_coef == 0.05 and model.gamma == 0.999
     obs = torch.as_tensor(
         np.stack([high.env.reset(seed=s)[0] for s in range(4)]), dtype=torch.float32
     )
     with torch.no_grad():
-        expected = F.log_softmax(high.prior.prior(obs), -1)
+        expected = F.log_softmax(high.models.prior(obs), -1)
         torch.testing.assert_close(model.policy.action_log_probs(obs), expected)
         assert model.prior_kl(obs).abs().max() < 1e-6
     model.save(tmp_path / "ppo.zip")

@@ -64,7 +64,9 @@ def test_behavioural_cloning_fits_the_expert_actions(env, data) -> None:
     obs = torch.as_tensor(data.observations)
     with torch.no_grad():
         initial_log_std = float(model.actor.get_action_dist_params(obs)[1].mean())
-    history = behavioural_cloning(model.actor, data, epochs=15, batch_size=64, lr=1e-3)
+    history = behavioural_cloning(
+        model.actor, data.observations, data.expert_actions, epochs=15, batch_size=64, lr=1e-3
+    )
     assert len(history) == 15 and history[-1] < 0.5 * history[0]
     with torch.no_grad():
         mean, log_std, _ = model.actor.get_action_dist_params(obs)
@@ -121,7 +123,9 @@ def cloned(env, data) -> SAC:
         policy_kwargs=dict(one_hot_start=env.one_hot_slice.start, n_heads=env.one_hot_size,
                            width=64, depth=2),
     )  # fmt: skip
-    behavioural_cloning(model.actor, data, epochs=10, batch_size=64, lr=1e-3)
+    behavioural_cloning(
+        model.actor, data.observations, data.expert_actions, epochs=10, batch_size=64, lr=1e-3
+    )
     return model
 
 

@@ -21,6 +21,7 @@ from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.rundir import RunDirectory
 from forgetting_bench.testbeds.robotic import run as robotic
 from forgetting_bench.testbeds.robotic.env import SequenceExpert, make_robotic_sequence
+from forgetting_bench.testbeds.robotic.learner import evaluation_seeds, success_row
 from forgetting_bench.testbeds.robotic.pretrained import pretrain
 from forgetting_bench.testbeds.robotic.run import (
     Probes,
@@ -29,9 +30,7 @@ from forgetting_bench.testbeds.robotic.run import (
     _settings,
     _start_finetuning,
     cache_dir,
-    evaluation_seeds,
     run_robotic,
-    success_row,
 )
 from forgetting_bench.testbeds.robotic.sequences import load_sequence
 

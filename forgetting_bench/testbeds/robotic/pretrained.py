@@ -12,7 +12,11 @@ the same pre-training reuses one model. Methods (SPEC §1.3, issue 4):
 - ``bc+critic``: BC, then the critic trained to the BC policy (:func:`~.pretraining.fit_critic`:
   Monte-Carlo policy evaluation, regressed onto the soft returns of ``critic_episodes`` of its
   episodes for ``critic_epochs`` passes): a pre-trained actor *and* a critic that knows its
-  values on the pre-trained stages, as FPC's SAC pre-training gives, in a minute.
+  values on the pre-trained stages, as FPC's SAC pre-training gives, in a minute;
+- ``play``, ``play+critic``: BC of the actions of task-agnostic play data (PTGM's dataset,
+  :mod:`.play`: ``expert_episodes`` episodes of the whole sequence, seeded ``seed``, from the
+  same cache), then for ``play+critic`` the critic fitted as for ``bc+critic``: the
+  BC-finetune baseline of PTGM (issue 13), pre-trained on exactly the data PTGM learns from.
 
 For a SAC agent the summary's ``critic`` says how well the critic predicts the Monte-Carlo
 returns of π_pre on the retained episodes (:func:`~.pretraining.critic_check`), which it was
@@ -70,6 +74,7 @@ from forgetting_bench.provenance import code_fingerprint, package_versions
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_json, cached_build, content_key, damage
 from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
+from forgetting_bench.testbeds.robotic.play import PlayConfig, play_data
 from forgetting_bench.testbeds.robotic.pretraining import (
     Transitions,
     behavioural_cloning,
@@ -115,7 +120,7 @@ SEED_PURPOSES = {
 """The :func:`~forgetting_bench.seeding.derive_seed` purposes of a pre-training (stable names:
 renaming one changes the numbers)."""
 
-METHODS = ("bc", "sac", "bc+sac", "bc+critic")
+METHODS = ("bc", "sac", "bc+sac", "bc+critic", "play", "play+critic")
 """The pre-training methods (:attr:`PretrainConfig.method`)."""
 
 FILES = ("config.json", "model.zip", "summary.json", "transitions.npz")
@@ -130,14 +135,15 @@ class PretrainConfig:
     """The sequence whose ``pretrained`` stages are learnt (one-hot of the whole sequence)."""
     agent: str = "sac"
     """The agent family: ``sac`` (the CW network) or ``ppo`` (SB3's MLP actor-critic)."""
-    method: Literal["bc", "sac", "bc+sac", "bc+critic"] = "bc"
-    """BC from the scripted experts, SAC, BC then SAC, or BC then the critic fitted to it."""
+    method: Literal["bc", "sac", "bc+sac", "bc+critic", "play", "play+critic"] = "bc"
+    """BC from the scripted experts, SAC, BC then SAC, BC then the critic fitted to it, or BC
+    from play data (then the critic fitted)."""
     width: int = 256
     """Width of the CW trunk."""
     depth: int = 4
     """Layers of the CW trunk."""
     expert_episodes: int = 100
-    """Noisy-expert episodes BC learns from."""
+    """Noisy-expert episodes BC learns from (play data's episodes for ``play``)."""
     expert_noise: float = 0.1
     """Std of the Gaussian action noise of those episodes."""
     bc_epochs: int = 100
@@ -165,9 +171,9 @@ class PretrainConfig:
             self.method in METHODS, f"invalid method={self.method!r}; valid: {', '.join(METHODS)}"
         )
         require(
-            self.method == "bc" or isinstance(registry.families[self.agent], SACFamily),
-            f"invalid pretrain method={self.method!r} for agent {self.agent!r}; valid: bc (SAC "
-            "pre-training and the critic fit need a SAC agent)",
+            self.method in ("bc", "play") or isinstance(registry.families[self.agent], SACFamily),
+            f"invalid pretrain method={self.method!r} for agent {self.agent!r}; valid: bc, play "
+            "(SAC pre-training and the critic fit need a SAC agent)",
         )
         counts = ("width", "depth", "expert_episodes", "bc_epochs", "eval_every", "eval_episodes",
                   "critic_episodes", "critic_epochs")  # fmt: skip
@@ -184,8 +190,10 @@ class PretrainConfig:
         """What the cache key hashes: every field, the sequence as loaded now, the agent family's
         hyperparameters, the fingerprint of :data:`CODE` and the versions of :data:`PACKAGES`."""
         sequence = load_sequence(self.sequence)
+        play = {"play": self.play_config().key_inputs()} if self.from_play else {}
         return {
             "config": asdict(self),
+            **play,
             "sequence": {
                 "stages": list(sequence.stages),
                 "pretrained": list(sequence.pretrained),
@@ -201,6 +209,16 @@ class PretrainConfig:
     def key(self) -> str:
         """The cache key: 16 hex digits of the SHA-256 of :meth:`key_inputs`."""
         return content_key(self.key_inputs())
+
+    @property
+    def from_play(self) -> bool:
+        """BC learns from play data (``play``, ``play+critic``)."""
+        return self.method.startswith("play")
+
+    def play_config(self) -> PlayConfig:
+        """The play data BC learns from with ``play``: ``expert_episodes`` episodes of the whole
+        sequence, seeded ``seed`` (what PTGM's cell of the same seed learns from)."""
+        return PlayConfig(sequence=self.sequence, episodes=self.expert_episodes, seed=self.seed)
 
     def seeds(self, purpose: str, count: int, first: int = 0) -> list[int]:
         """Seeds ``first, ..., first + count - 1`` of ``purpose`` (one of :data:`SEED_PURPOSES`)."""
@@ -256,7 +274,9 @@ def _policy(model: RegularisedAlgorithm) -> Any:
     return model.policy if isinstance(model.policy, ActorCriticPolicy) else model.actor
 
 
-def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedAlgorithm, dict]:
+def _train(
+    config: PretrainConfig, env: StitchedEnv, cache: Path
+) -> tuple[RegularisedAlgorithm, dict]:
     model = _new_agent(config, env)
     summary: dict = {"sac_steps": 0, "seconds": {}}
     clock = time.perf_counter()
@@ -266,18 +286,24 @@ def _train(config: PretrainConfig, env: StitchedEnv) -> tuple[RegularisedAlgorit
         summary["seconds"][name] = round(time.perf_counter() - clock, 1)
         clock = time.perf_counter()
 
-    if "bc" in config.method:
-        data = collect_expert_data(
-            env,
-            config.seeds("pretrain/expert-episodes", config.expert_episodes),
-            config.expert_noise,
-            noise_seed=config.seeds("pretrain/expert-noise", 1)[0],
-        )
+    if config.method != "sac":
+        if config.from_play:
+            play = play_data(config.play_config(), cache).load()
+            observations, targets = play.observations, play.actions
+        else:
+            data = collect_expert_data(
+                env,
+                config.seeds("pretrain/expert-episodes", config.expert_episodes),
+                config.expert_noise,
+                noise_seed=config.seeds("pretrain/expert-noise", 1)[0],
+            )
+            observations, targets = data.observations, data.expert_actions
         summary["bc_final_loss"] = behavioural_cloning(
-            _policy(model), data, config.bc_epochs, seed=config.seeds("pretrain/bc-batches", 1)[0]
-        )[-1]
+            _policy(model), observations, targets, config.bc_epochs,
+            seed=config.seeds("pretrain/bc-batches", 1)[0],
+        )[-1]  # fmt: skip
         phase("bc")
-    if config.method == "bc+critic":
+    if config.method.endswith("+critic"):
         seeds = config.seeds("pretrain/critic-episodes", config.critic_episodes)
         own = collect_transitions(env, functools.partial(_sample, model), seeds)
         losses = fit_critic(
@@ -315,16 +341,16 @@ def pretrain(config: PretrainConfig, cache: Path) -> Pretrained:
     rebuilt, with one line on stderr naming it (:func:`~forgetting_bench.storage.cached_build`).
     """
     path = cached_build(
-        Path(cache), config.key, FILES, lambda out: _build(config, out), "pre-trained model"
+        Path(cache), config.key, FILES, lambda out: _build(config, out, cache), "pre-trained model"
     )
     return Pretrained(path, config)
 
 
-def _build(config: PretrainConfig, out: Path) -> None:
+def _build(config: PretrainConfig, out: Path, cache: Path) -> None:
     start = time.perf_counter()
     inputs = config.key_inputs()
     env = make_robotic_sequence(config.sequence, stages="pretrained")
-    model, summary = _train(config, env)
+    model, summary = _train(config, env, cache)
     model.save(out / "model.zip")
 
     seeds = config.seeds("pretrain/retained-episodes", config.retained_episodes)

@@ -150,17 +150,19 @@ def _action_and_spread(policy: Policy, obs: torch.Tensor) -> tuple[torch.Tensor,
 
 def behavioural_cloning(
     policy: Policy,
-    data: Transitions,
+    observations: np.ndarray,
+    targets: np.ndarray,
     epochs: int = 100,
     batch_size: int = 256,
     lr: float = 3e-4,
     seed: int = 0,
 ) -> list[float]:
-    """Fit ``policy`` (in place) to ``data``: a regression of its mean action on the expert's,
-    with its log-std fitted as a Gaussian NLL of the residual; return the mean regression loss
-    of each epoch. A PPO policy's value network is left as it is."""
-    obs = torch.as_tensor(data.observations, device=policy.device)
-    target = torch.as_tensor(data.expert_actions, device=policy.device)
+    """Fit ``policy`` (in place) to the actions ``targets`` at ``observations`` (a scripted
+    expert's, or play data's): a regression of its mean action on the target, with its log-std
+    fitted as a Gaussian NLL of the residual; return the mean regression loss of each epoch. A
+    PPO policy's value network is left as it is."""
+    obs = torch.as_tensor(observations, device=policy.device)
+    target = torch.as_tensor(targets, device=policy.device)
     fitted = SB3PolicyPath(policy) if isinstance(policy, ActorCriticPolicy) else policy
     optimizer = torch.optim.Adam(fitted.parameters(), lr=lr)
 

@@ -38,7 +38,6 @@ import json
 import os
 import shutil
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -63,10 +62,11 @@ from forgetting_bench.runs.result import RunResult
 from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_text
-from forgetting_bench.testbeds.robotic.check import run_episode
 from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
+from forgetting_bench.testbeds.robotic.learner import Learner, evaluation_seeds, success_row
 from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, pretrain
 from forgetting_bench.testbeds.robotic.pretraining import Transitions
+from forgetting_bench.testbeds.robotic.ptgm import PTGMLearner, check_ptgm
 from forgetting_bench.testbeds.robotic.sequences import TaskSequence, load_sequence
 
 SCRATCH_IGNORES = frozenset({
@@ -101,11 +101,12 @@ class RoboticConfig:
     """Width of the CW trunk (pre-training uses the same network)."""
     depth: int = 4
     """Layers of the CW trunk."""
-    pretrain: Literal["bc", "sac", "bc+sac", "bc+critic"] = "bc"
-    """How the pre-trained stages are learnt (see :mod:`.pretrained`)."""
+    pretrain: Literal["bc", "sac", "bc+sac", "bc+critic", "play", "play+critic"] = "bc"
+    """How the pre-trained stages are learnt (see :mod:`.pretrained`); ``play`` and
+    ``play+critic`` learn from play data, which method ``ptgm`` needs (PTGM learns from it)."""
     pretrain_episodes: int = 100
-    """Noisy-expert episodes for BC pre-training, and episodes of the BC policy for the critic
-    fit (``bc+critic``)."""
+    """Noisy-expert episodes for BC pre-training (play data's episodes with ``play*``, PTGM's
+    too), and episodes of the BC policy for the critic fit (``*+critic``)."""
     pretrain_epochs: int = 100
     """BC epochs."""
     pretrain_sac_steps: int = 200_000
@@ -191,8 +192,12 @@ RESETS = {"none": (), "actor": ("actor",), "actor+critic": ("actor", "critic")}
 
 
 def check(config: RoboticConfig, method: MethodConfig) -> None:
-    """Refuse, when the matrix is read, a method the config's agent family cannot run."""
-    registry.families[config.agent].check(config.agent, method)
+    """Refuse, when the matrix is read, a method the config's agent family cannot run (or a
+    PTGM cell the config cannot make, :func:`~.ptgm.check_ptgm`)."""
+    if method.from_play:
+        check_ptgm(config, method)
+    else:
+        registry.families[config.agent].check(config.agent, method)
 
 
 def run_robotic(
@@ -221,35 +226,32 @@ def _run(
     config: RoboticConfig, seed: int, method: MethodConfig, work_dir: Path | None
 ) -> RunResult:
     torch.manual_seed(seed)
-    family = registry.families[config.agent]
-    env = make_robotic_sequence(config.sequence)
     sequence = load_sequence(config.sequence)
-    artefact = pretrain(config.pretrain_config(seed), cache_dir())
-    retained = artefact.transitions()
-    settings = _settings(family, config, seed, method)
-    # SB3 builds the (episodic-memory) replay buffer with these settings while loading.
-    pretrained = family.load(artefact.model_path, env, **settings)
-    prior = copy.deepcopy(pretrained.policy)  # π_pre, before anything modifies it
-    probes = Probes.sample(retained, config.probe_states, seed, env.one_hot_slice)
-    resumed = _resume(family, config, method, env, work_dir) if work_dir is not None else None
+    learner: Learner = (
+        PTGMLearner(config, seed, method, cache_dir())
+        if method.from_play
+        else FamilyLearner(config, seed, method)
+    )
+    resumed = _resume(learner, config, work_dir) if work_dir is not None else None
     if resumed is None:
-        model = _start_finetuning(family, pretrained, method, config, retained, settings)
+        learner.start()
         record, first = Record(), 0
         if work_dir is not None:
             shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
     else:
-        model, record, first = resumed
+        record, first = resumed
+    model = learner.model
     if work_dir is not None:
         model.set_logger(make_logger(work_dir / SB3_LOG))
 
-    eval_env = make_robotic_sequence(config.sequence)  # training keeps its episode in `env`
-    known = [k for k, stage in enumerate(env.stage_names) if stage in sequence.pretrained]
+    learner.open_evaluation()  # its own env: training keeps its episode in the training env
+    known = [k for k, stage in enumerate(sequence.stages) if stage in sequence.pretrained]
     for step in range(first, config.steps + 1, config.eval_every):
         if step > 0:
             chunk = derive_seed(seed, "training-episode", step // config.eval_every)
             # The first call starts fine-tuning's own step count (and learning_starts).
-            family.learn(model, config.eval_every, chunk, first=step == config.eval_every)
-        row, loglik = _evaluate(family, model, eval_env, prior, probes, config, seed, step, known)
+            learner.learn(config.eval_every, chunk, first=step == config.eval_every)
+        row, loglik = learner.evaluate(step, known)
         record.add(row, loglik)
         if work_dir is None:
             continue
@@ -262,14 +264,57 @@ def _run(
                        pretrained=pretrained_success)  # fmt: skip
         if step < config.steps:
             with Checkpoints(work_dir / CHECKPOINTS).write(step) as directory:
-                family.save(model, directory)
+                learner.save(directory)
                 record.save(directory)
     metrics = pd.DataFrame(record.rows)
     return RunResult(
         metrics=metrics,
-        summary=_summary(metrics, sequence),
-        arrays={"probe_observations": probes.observations.numpy(), **record.arrays()},
+        summary={**_summary(metrics, sequence), **learner.summary()},
+        arrays={"probe_observations": learner.probe_observations, **record.arrays()},
     )
+
+
+class FamilyLearner(Learner):
+    """Fine-tuning with an agent family (:mod:`forgetting_bench.agents.families`): π_pre (or a
+    fresh agent) with the method's regularisers, probed against π_pre."""
+
+    def __init__(self, config: RoboticConfig, seed: int, method: MethodConfig) -> None:
+        self.config, self.seed, self.method = config, seed, method
+        self.family = family = registry.families[config.agent]
+        self.env = make_robotic_sequence(config.sequence)
+        artefact = pretrain(config.pretrain_config(seed), cache_dir())
+        self.retained = artefact.transitions()
+        self.settings = _settings(family, config, seed, method)
+        # SB3 builds the (episodic-memory) replay buffer with these settings while loading.
+        self.pretrained = family.load(artefact.model_path, self.env, **self.settings)
+        self.prior = copy.deepcopy(self.pretrained.policy)  # π_pre, before anything modifies it
+        self.probes = Probes.sample(
+            self.retained, config.probe_states, seed, self.env.one_hot_slice
+        )
+        self.probe_observations = self.probes.observations.numpy()
+
+    def start(self) -> None:
+        self.model = _start_finetuning(
+            self.family, self.pretrained, self.method, self.config, self.retained, self.settings
+        )
+
+    def resume(self, directory: Path) -> None:
+        self.model = self.family.resume(directory, self.env, self.method)
+
+    def open_evaluation(self) -> None:
+        self.eval_env = make_robotic_sequence(self.config.sequence)
+
+    def learn(self, steps: int, episode_seed: int, first: bool) -> None:
+        self.family.learn(self.model, steps, episode_seed, first)
+
+    def evaluate(self, step: int, known: list[int]) -> tuple[dict, np.ndarray | None]:
+        return _evaluate(
+            self.family, self.model, self.eval_env, self.prior, self.probes, self.config,
+            self.seed, step, known,
+        )  # fmt: skip
+
+    def save(self, directory: Path) -> None:
+        self.family.save(self.model, directory)
 
 
 def _settings(
@@ -280,11 +325,10 @@ def _settings(
     return family.settings(method, seed=seed, **options)
 
 
-def _resume(
-    family: AgentFamily, config: RoboticConfig, method: MethodConfig, env, work_dir: Path
-) -> tuple[RegularisedAlgorithm, Record, int] | None:
-    """The agent, record and next step of the newest checkpoint in ``work_dir`` that is whole
-    and loads; damaged or unloadable ones are discarded (saying so). None: start afresh."""
+def _resume(learner: Learner, config: RoboticConfig, work_dir: Path) -> tuple[Record, int] | None:
+    """Resume ``learner`` from the newest checkpoint in ``work_dir`` that is whole and loads,
+    returning its record and next step; damaged or unloadable ones are discarded (saying so).
+    None: start afresh."""
     checkpoints = Checkpoints(work_dir / CHECKPOINTS)
 
     def say(line: str) -> None:
@@ -295,41 +339,47 @@ def _resume(
     while (latest := checkpoints.latest()) is not None:
         done, directory = latest
         try:
-            model = family.resume(directory, env, method)
+            learner.resume(directory)
             record = Record.load(directory)
         except (CheckpointError, OSError, ValueError, KeyError) as error:
             say(f"checkpoint {done} does not load ({error}); discarded")
             checkpoints.discard(done)
             continue
         truncate_log(work_dir / SB3_LOG / "progress.csv", done)
-        return model, record, done + config.eval_every
+        return record, done + config.eval_every
     return None
 
 
 @dataclass
 class Record:
-    """What a run has measured so far: a metrics row and the per-state log-likelihoods
-    ``(2, n)`` (the expert's and π_pre's actions) per evaluation point; kept in checkpoints."""
+    """What a run has measured so far: a metrics row and, for a learner that has them, the
+    per-state log-likelihoods ``(2, n)`` (the expert's and π_pre's actions) per evaluation
+    point; kept in checkpoints."""
 
     rows: list[dict] = field(default_factory=list)
     logliks: list[np.ndarray] = field(default_factory=list)
 
-    def add(self, row: dict, loglik: np.ndarray) -> None:
+    def add(self, row: dict, loglik: np.ndarray | None) -> None:
         self.rows.append(row)
-        self.logliks.append(loglik)
+        if loglik is not None:
+            self.logliks.append(loglik)
 
     def arrays(self) -> dict[str, np.ndarray]:
+        if not self.logliks:
+            return {}
         stacked = np.stack(self.logliks)
         return {"expert_loglik": stacked[:, 0], "prior_loglik": stacked[:, 1]}
 
     def save(self, directory: Path) -> None:
         atomic_write_text(directory / "rows.json", json.dumps(self.rows))
-        np.save(directory / "loglik.npy", np.stack(self.logliks))
+        if self.logliks:
+            np.save(directory / "loglik.npy", np.stack(self.logliks))
 
     @classmethod
     def load(cls, directory: Path) -> Record:
         rows = json.loads((directory / "rows.json").read_text(encoding="utf-8"))
-        return cls(rows, list(np.load(directory / "loglik.npy")))
+        logliks = directory / "loglik.npy"
+        return cls(rows, list(np.load(logliks)) if logliks.exists() else [])
 
 
 @dataclass(frozen=True)
@@ -404,39 +454,6 @@ def _evaluate(
     )
     row |= _cka(family, prior, model.policy, probes, known)
     return row, loglik
-
-
-def evaluation_seeds(seed: int, episodes: int) -> list[int]:
-    """The run's evaluation episodes: ``episodes`` stochastic ones, then the deterministic one.
-    The same at every evaluation point (one fixed set of layouts per run seed)."""
-    return [derive_seed(seed, "evaluation", e) for e in range(episodes + 1)]
-
-
-def success_row(
-    env, policy: Callable[[np.ndarray, bool], np.ndarray], seeds: list[int]
-) -> dict[str, float]:
-    """Success with ``policy(obs, deterministic)`` on the episodes ``seeds`` (all but the last
-    stochastic, the last deterministic: columns ``*_det``), of the whole sequence and of each
-    stage on its own (FPC §3.1, modes a and b).
-
-    ``success`` is FPC's whole-sequence success, the fraction of the sequence's stages solved
-    (Algorithm 2 returns the number of solved environments; Fig. 3's left panel is "how many
-    tasks it can solve on average"), ``all_solved`` the fraction of episodes solving every
-    stage, ``stage<k>`` the success of stage k played alone.
-    """
-    row = {}
-    for suffix, deterministic, episodes in (("", False, seeds[:-1]), ("_det", True, seeds[-1:])):
-
-        def act(obs: np.ndarray, deterministic: bool = deterministic) -> np.ndarray:
-            return policy(obs, deterministic)
-
-        ends = [run_episode(env, act, s)[0] for s in episodes]
-        row[f"success{suffix}"] = float(np.mean([info["score"] for info in ends]))
-        row[f"all_solved{suffix}"] = float(np.mean([info["success"] for info in ends]))
-        for k in range(len(env.stages)):
-            alone = [run_episode(env, act, s, start_stage=k, end_stage=k + 1)[0] for s in episodes]
-            row[f"stage{k}{suffix}"] = float(np.mean([info["success"] for info in alone]))
-    return row
 
 
 @torch.no_grad()
