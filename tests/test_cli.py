@@ -199,3 +199,22 @@ def test_check_runs_the_env_checker_and_the_expert(capsys: pytest.CaptureFixture
     assert "whole sequence, 1 expert episodes: 100% solved, 2.00 of 2 stages" in out
     assert "drawer-open-v3           100%" in out and "pick-place-v3            100%" in out
     assert "steps/s" in out
+
+
+def test_a_ptgm_smoke_cell_runs_from_its_matrix_and_is_reported(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """ptgm:smoke's PTGM cell end to end from the CLI: play data, models, the high level, its
+    metrics, and the report's page with it (measured: 15 s on a busy core)."""
+    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    argv = ["run", "ptgm:smoke", "--out", str(out), "--methods", "ptgm", "--no-progress"]
+    code, printed, _ = run(capsys, *argv)
+    assert code == 0 and "1 ran, 0 already complete, 0 failed" in printed
+    (cell,) = (out / "cells").glob("robotic-ptgm-*")
+    metrics = (cell / "metrics.csv").read_text().splitlines()
+    assert len(metrics) == 1 + 3 and "kl_prior" in metrics[0] and "env_steps" in metrics[0]
+    assert json.loads((cell / "summary.json").read_text())["ptgm"]["clusters"]["n"] == 8
+    code, _, _ = run(capsys, "report", str(out), "--out", str(tmp_path / "report"))
+    page = (tmp_path / "report" / "report.md").read_text()
+    assert code == 0 and "robotic_kl_0.png" in page and "| ptgm" in page

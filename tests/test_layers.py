@@ -23,7 +23,7 @@ LAYERS: dict[str, int] = {
     "metrics": 2,
     "methods": 3,
     "agents": 4,
-    "ptgm": 4,  # PTGM's play data, and later its models (which may use the agents)
+    "ptgm": 4,  # PTGM's play data, models and high level (which use the agents)
     "runs": 5,
     "report": 6,
     "testbeds": 7,

@@ -22,6 +22,7 @@ A directory written by :meth:`PTGMModels.save`::
 from __future__ import annotations
 
 import json
+import pickle
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -128,7 +129,8 @@ class PTGMModels:
                 prior = make_prior(saved["obs_dim"], saved["n_goals"], tuple(saved["net_arch"]))
                 prior.load_state_dict(saved["state_dict"])
             summary = json.loads((directory / "summary.json").read_text(encoding="utf-8"))
-        except (OSError, KeyError, ValueError, TypeError, RuntimeError) as error:
+        except (OSError, EOFError, KeyError, IndexError, ValueError, TypeError, RuntimeError,
+                pickle.UnpicklingError) as error:  # fmt: skip
             raise CheckpointError(
                 f"cannot read PTGM models in {str(directory)!r}: {type(error).__name__}: {error}"
             ) from None

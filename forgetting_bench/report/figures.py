@@ -30,9 +30,16 @@ def save_figure(figure: Figure, path: Path) -> None:
         plt.close(figure)
 
 
-def plot_method_curves(panels: Mapping[str, pd.DataFrame], title: str) -> Figure:
+def plot_method_curves(
+    panels: Mapping[str, pd.DataFrame],
+    title: str,
+    ylabel: str = "success",
+    ylim: tuple[float, float] | None = (-0.05, 1.05),
+    log: bool = False,
+) -> Figure:
     """One panel per curve (``panels[label]``: tidy ``method, step, mean, low, high``), one line
-    per method with its 90% CI band."""
+    per method with its 90% CI band; success on ``[0, 1]`` by default (``log``: a symmetric-log
+    y axis, linear below 1e-3, for quantities spanning decades from 0)."""
     n = len(panels)
     columns = min(n, 3)
     rows = -(-n // columns)
@@ -45,7 +52,11 @@ def plot_method_curves(panels: Mapping[str, pd.DataFrame], title: str) -> Figure
             ax.fill_between(
                 rows_["step"], rows_["low"], rows_["high"], color=f"C{i}", alpha=0.2, lw=0
             )
-        ax.set(title=label, xlabel="fine-tuning steps", ylabel="success", ylim=(-0.05, 1.05))
+        ax.set(title=label, xlabel="fine-tuning steps", ylabel=ylabel)
+        if ylim is not None:
+            ax.set_ylim(*ylim)
+        if log:
+            ax.set_yscale("symlog", linthresh=1e-3)
         ax.title.set_fontsize(9)
     axes.flat[0].legend(fontsize=7)
     figure.suptitle(title)

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 
+from forgetting_bench import registry
 from forgetting_bench.errors import ConfigError, UnknownNameError
 from forgetting_bench.experiment.matrix import Cell, load_matrix, parse_matrix, shipped_matrices
 
@@ -181,3 +182,31 @@ def test_preset_durations_are_worded_alike() -> None:
         for preset in load_matrix(name)[0].presets.values():
             text = DURATION.sub("", preset.description)
             assert not re.search(r"minute|hour|\bsecond", text), (name, preset.description)
+
+
+def test_the_ptgm_matrices_compare_on_one_play_data_and_ablate_each_part() -> None:
+    comparison, default = load_matrix("ptgm")
+    assert default == "laptop" and {"smoke", "laptop", "paper"} <= set(comparison.presets)
+    laptop = comparison.cells("laptop")
+    assert {c.method for c in laptop} == {"scratch", "finetune", "bc", "ptgm"}
+    assert {c.seed for c in laptop} == {0, 1, 2}
+    # Every method of a seed learns from one play data (and so BC-finetune is PTGM's baseline).
+    assert {(c.config.pretrain, c.config.pretrain_episodes) for c in laptop} == {
+        ("play+critic", 100)
+    }
+    assert {c.config.sequence for c in laptop} == {"drawer-close-push-wall"}
+    ablations, _ = load_matrix("ptgm-ablations")
+    cells = [c for c in ablations.cells("laptop") if c.method == "ptgm"]
+    varied = {
+        (name, value)
+        for c in cells
+        for name, value in c.method_params.items()
+        if value != registry.methods["ptgm"].parameters()[name].default
+    }
+    assert varied == {
+        ("n_clusters", 10), ("n_clusters", 100), ("k", 10), ("k", 50), ("clustering", False),
+        ("prior", False), ("init_from_prior", False),
+    }  # fmt: skip
+    assert len(cells) == 8 * 3  # the default cell of two experiments runs once
+    for matrix in (comparison, ablations):
+        assert all(c.config.steps <= 1_000 for c in matrix.cells("smoke"))

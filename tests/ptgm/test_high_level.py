@@ -20,7 +20,7 @@ from torch.nn import functional as F
 
 from forgetting_bench.agents.discrete_sac import DiscreteSAC
 from forgetting_bench.agents.prior_ppo import PriorKLPPO
-from forgetting_bench.errors import ConfigError
+from forgetting_bench.errors import CheckpointError, ConfigError
 from forgetting_bench.ptgm.data import PlayData
 from forgetting_bench.ptgm.high_level import (
     ClusterGoalEnv,
@@ -31,6 +31,7 @@ from forgetting_bench.ptgm.high_level import (
     make_agent,
 )
 from forgetting_bench.ptgm.low_level import GoalConditionedPolicy, LowLevelConfig
+from forgetting_bench.ptgm.models import PTGMModels
 from forgetting_bench.ptgm.prior import PriorConfig, make_prior
 from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
 from forgetting_bench.testbeds.robotic.play_replay import play_config
@@ -310,3 +311,39 @@ def test_the_config_refuses_a_prior_that_does_not_match_the_high_level() -> None
         HighLevelConfig(k=10)
     with pytest.raises(ConfigError, match="net_arch"):
         HighLevelConfig(net_arch=(64,))
+
+
+def test_the_models_save_and_load_to_the_same_goals_actions_and_prior(
+    high: PTGMHighLevel, robotic_play: PlayData, tmp_path
+) -> None:
+    models = high.models
+    models.save(tmp_path)
+    loaded = PTGMModels.load(tmp_path)
+    assert loaded.goal_space == models.goal_space and loaded.summary == models.summary
+    assert models.clusters is not None and loaded.clusters is not None
+    for field in dataclasses.fields(models.clusters):
+        np.testing.assert_array_equal(
+            getattr(loaded.clusters, field.name), getattr(models.clusters, field.name)
+        )
+    obs = torch.as_tensor(robotic_play.observations[:50])
+    goals = torch.as_tensor(models.clusters.goals[np.arange(50) % N])
+    for ours, theirs in zip(
+        loaded.low_level(obs, goals), models.low_level(obs, goals), strict=True
+    ):
+        torch.testing.assert_close(ours, theirs, rtol=0, atol=0)
+    assert models.prior is not None and loaded.prior is not None
+    torch.testing.assert_close(loaded.prior(obs), models.prior(obs), rtol=0, atol=0)
+    (tmp_path / "prior.pt").write_bytes(b"torn")
+    with pytest.raises(CheckpointError, match=r"cannot read PTGM models in '.*'"):
+        PTGMModels.load(tmp_path)
+
+
+def test_without_clustering_there_are_no_clusters_nor_prior_and_the_agent_is_sac(
+    robotic_play: PlayData, robotic_env: StitchedEnv
+) -> None:
+    config = dataclasses.replace(TINY, clustering=False)
+    built = build_high_level(robotic_play, robotic_env, config, **SMALL_SAC)
+    assert built.models.clusters is None and built.models.prior is None
+    assert isinstance(built.env, ContinuousGoalEnv) and type(built.agent).__name__ == "SAC"
+    goals = built.models.goal_space.extract(robotic_play.next_observations)
+    np.testing.assert_allclose(built.models.goal_mean, goals.mean(axis=0), rtol=1e-5, atol=1e-6)

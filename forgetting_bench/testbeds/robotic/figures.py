@@ -32,7 +32,7 @@ def plot_cka(tidy: pd.DataFrame, title: str) -> Figure:
                 ax.plot(curve["step"], curve["cka"], color=colour, label=layer)
             ax.set(title=f"{method}: {network}", ylim=(-0.02, 1.02))
             ax.title.set_fontsize(9)
-        row[0].set_ylabel("linear CKA vs pre-trained")
+        row[0].set_ylabel("linear CKA vs the start")
         row[-1].legend(fontsize=6, loc="lower left")
     for ax in axes[-1]:
         ax.set_xlabel("fine-tuning steps")

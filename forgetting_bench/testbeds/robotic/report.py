@@ -255,16 +255,18 @@ def reference_table(settings: list[Setting]) -> pd.DataFrame:
 
 def curves(results: Results, setting: Setting, metric: str, seed: int = 0) -> pd.DataFrame:
     """Tidy ``method, step, mean, low, high`` of ``metric`` over seeds (90% bootstrap), for
-    every curve of :attr:`Setting.compared`."""
+    every curve of :attr:`Setting.compared` whose runs recorded it (none: an empty frame)."""
     rows = []
     for method, run_ids in setting.compared.items():
-        tables = [results.metrics(r) for r in run_ids]
+        tables = [t for t in map(results.metrics, run_ids) if metric in t]
+        if not tables:
+            continue
         steps = tables[0]["step"].to_numpy()
         stacked = np.stack([t[metric].to_numpy(float) for t in tables if len(t) == len(steps)])
         iv = bootstrap_ci(stacked, seed=seed)
         rows.append(pd.DataFrame({"method": method, "step": steps, "mean": iv.estimate,
                                   "low": iv.low, "high": iv.high}))  # fmt: skip
-    return pd.concat(rows, ignore_index=True)
+    return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
 
 
 def success_panels(results: Results, setting: Setting) -> dict[str, pd.DataFrame]:

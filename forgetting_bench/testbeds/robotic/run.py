@@ -5,7 +5,10 @@ The pre-trained agent comes from the artefact cache (:mod:`.pretrained`, under
 needs the same pre-training shares one. The agent family (``agent``: ``sac``, ``ppo``, any
 registered one; :mod:`forgetting_bench.agents.families`) builds, trains, checkpoints and probes
 the agent; the method (any of :data:`forgetting_bench.registry.methods`: FT, scratch, L2, EWC,
-BC, EM, KL, ...) decides what fine-tuning adds, with its parameters from the matrix.
+BC, EM, KL, ...) decides what fine-tuning adds, with its parameters from the matrix. Both sit in
+a :class:`FamilyLearner`; method ``ptgm`` (PTGM, which starts from models pre-trained on play
+data rather than from π_pre) has its own :class:`~.ptgm.PTGMLearner`, run, checkpointed and
+evaluated by the same loop (:mod:`.learner`).
 
 Every ``eval_every`` steps the run records, per evaluation point (``metrics.csv``), with the
 stochastic policy on ``eval_episodes`` episodes and the deterministic one on one more (the

@@ -135,9 +135,26 @@ def _setting_figures(
     if len(cka):
         lines += figure_block(
             robotic_figures.plot_cka(
-                cka, f"{setting.name}: CKA per layer against the pre-trained nets"
+                cka, f"{setting.name}: CKA per layer against the nets training started from"
             ),
             out, f"robotic_cka_{index}.png", f"CKA per layer of {setting.name}",
+        )  # fmt: skip
+    kl = robotic.curves(results, setting, "kl_prior")
+    if len(kl):
+        lines += [
+            "KL from the policy each method started from, on its probe states: π_pre's "
+            "KL(π_pre ‖ π_θ) on π_pre's own states for the agents fine-tuned from it (and "
+            "scratch's fresh network), the goal prior's KL(π_ψ ‖ π_θ) on play-data states for "
+            "PTGM's high level; CKA above is likewise against π_pre's networks, or PTGM's high "
+            "level as its training began.",
+            "",
+        ]
+        lines += figure_block(
+            figures.plot_method_curves(
+                {"KL to the starting policy": kl}, f"{setting.name}: KL during fine-tuning",
+                ylabel="nats", ylim=None, log=True,
+            ),
+            out, f"robotic_kl_{index}.png", f"KL to the starting policy of {setting.name}",
         )  # fmt: skip
     scatter = robotic.loglik_scatter(results, setting)
     if scatter is not None:
