@@ -220,6 +220,10 @@ PTGM = Method(
             "kl_coef", float, 0.05,
             "α of the PPO high level, reward units per nat of KL(π_ψ ‖ π_θ) (PTGM Minecraft)",
         ),
+        Parameter(
+            "reward_scale", float, 1.0,
+            "what the high-level reward (the sum of the k rewards) is multiplied by",
+        ),
     ),
 )  # fmt: skip
 

@@ -60,8 +60,9 @@ class HighLevelEnv(gym.Wrapper[np.ndarray, Any, np.ndarray, np.ndarray], abc.ABC
     ## Reward
 
     The undiscounted sum of the low-level steps' rewards (as PTGM's ``HighlevelWrapper``
-    sums them): the high-level agent discounts by its γ once per high-level step. A stitched
-    env's success bonus is part of the step that earned it, so it is in the sum.
+    sums them), times ``reward_scale`` (1 by default): the high-level agent discounts by its γ
+    once per high-level step. A stitched env's success bonus is part of the step that earned
+    it, so it is in the sum.
 
     ## Episode end
 
@@ -77,7 +78,7 @@ class HighLevelEnv(gym.Wrapper[np.ndarray, Any, np.ndarray, np.ndarray], abc.ABC
 
     * ``stage_successes``: how many of them did (a stage can end mid-way through k steps);
     * ``low_level_steps``: the low-level steps taken (k, fewer at the episode's end);
-    * ``low_level_reward``: their summed reward (the high-level reward);
+    * ``low_level_reward``: their summed reward (unscaled);
     * ``goal``: the goal vector the low-level policy was given (float32).
 
     ## Arguments
@@ -88,6 +89,9 @@ class HighLevelEnv(gym.Wrapper[np.ndarray, Any, np.ndarray, np.ndarray], abc.ABC
     * ``deterministic``: the low-level policy's mean action (the default, as PTGM's goal
       reaching is measured, ``docs/ptgm.md``); False samples N(mean, σ²), clipped, from the
       wrapped env's ``np_random`` (seeded by ``reset(seed=...)``).
+    * ``reward_scale``: what the summed reward is multiplied by (> 0). PTGM's settings (α
+      starting at 1, δ in nats) were made for Kitchen, whose reward is at most 4 an episode;
+      a scale puts another env's return in comparable units.
 
     ## Version history
 
@@ -100,10 +104,13 @@ class HighLevelEnv(gym.Wrapper[np.ndarray, Any, np.ndarray, np.ndarray], abc.ABC
         low_level: GoalConditionedPolicy,
         k: int = 20,
         deterministic: bool = True,
+        reward_scale: float = 1.0,
     ) -> None:
         super().__init__(env)
         require(k >= 1, f"invalid k={k!r}; valid: >= 1 (low-level steps per action)")
+        require(reward_scale > 0, f"invalid reward_scale={reward_scale!r}; valid: > 0")
         self.low_level, self.k, self.deterministic = low_level, k, deterministic
+        self.reward_scale = reward_scale
         self._obs: np.ndarray | None = None
         self.total_low_level_steps = 0
         """Low-level steps taken since the env was made (a learner's environment steps)."""
@@ -143,7 +150,7 @@ class HighLevelEnv(gym.Wrapper[np.ndarray, Any, np.ndarray, np.ndarray], abc.ABC
             "low_level_reward": total,
             "goal": goal,
         }
-        return obs, total, bool(terminated), bool(truncated), info
+        return obs, self.reward_scale * total, bool(terminated), bool(truncated), info
 
 
 class ClusterGoalEnv(HighLevelEnv):
@@ -161,8 +168,9 @@ class ClusterGoalEnv(HighLevelEnv):
         goals: np.ndarray,
         k: int = 20,
         deterministic: bool = True,
+        reward_scale: float = 1.0,
     ) -> None:
-        super().__init__(env, low_level, k, deterministic)
+        super().__init__(env, low_level, k, deterministic, reward_scale)
         self.goals = np.asarray(goals, np.float32)
         require(self.goals.ndim == 2 and len(self.goals) >= 1, "goals must be (N >= 1, goal_dim)")
         self.action_space = gym.spaces.Discrete(len(self.goals))
@@ -193,8 +201,9 @@ class ContinuousGoalEnv(HighLevelEnv):
         k: int = 20,
         deterministic: bool = True,
         limit: float = 3.0,
+        reward_scale: float = 1.0,
     ) -> None:
-        super().__init__(env, low_level, k, deterministic)
+        super().__init__(env, low_level, k, deterministic, reward_scale)
         self.mean, self.scale = np.asarray(mean, np.float32), np.asarray(scale, np.float32)
         require(self.mean.shape == self.scale.shape and self.mean.ndim == 1, "mean, scale: (dim,)")
         require(limit > 0, f"invalid limit={limit!r}; valid: > 0")
@@ -253,6 +262,8 @@ class HighLevelConfig:
     """α of the ``"ppo"`` agent, reward units per nat (PTGM Minecraft: 0.05); 0: no prior."""
     deterministic_low_level: bool = True
     """The low-level policy acts by its mean (see :class:`HighLevelEnv`)."""
+    reward_scale: float = 1.0
+    """What the high-level reward (the k rewards' sum) is multiplied by (:class:`HighLevelEnv`)."""
     low_level: LowLevelConfig = LowLevelConfig()  # noqa: RUF009 (frozen)
     """How the low-level policy is trained."""
     prior: PriorConfig = PriorConfig()  # noqa: RUF009 (frozen)
@@ -276,6 +287,7 @@ class HighLevelConfig:
             f"net_arch={self.net_arch}",
         )
         require(self.kl_coef >= 0, f"invalid kl_coef={self.kl_coef!r}; valid: >= 0")
+        require(self.reward_scale > 0, f"invalid reward_scale={self.reward_scale!r}; valid: > 0")
         require(
             self.target_kl is None or self.target_kl >= 0,
             f"invalid target_kl={self.target_kl!r}; valid: >= 0 nats, or None",
@@ -312,9 +324,12 @@ def high_level_env(models: PTGMModels, env: gym.Env, config: HighLevelConfig) ->
     c, low = config, models.low_level
     if models.clusters is None:
         return ContinuousGoalEnv(
-            env, low, models.goal_mean, models.goal_scale, c.k, c.deterministic_low_level
-        )
-    return ClusterGoalEnv(env, low, models.clusters.goals, c.k, c.deterministic_low_level)
+            env, low, models.goal_mean, models.goal_scale, c.k, c.deterministic_low_level,
+            reward_scale=c.reward_scale,
+        )  # fmt: skip
+    return ClusterGoalEnv(
+        env, low, models.clusters.goals, c.k, c.deterministic_low_level, c.reward_scale
+    )
 
 
 def make_agent(

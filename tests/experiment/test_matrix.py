@@ -205,8 +205,8 @@ def test_the_ptgm_matrices_compare_on_one_play_data_and_ablate_each_part() -> No
     }
     assert varied == {
         ("n_clusters", 10), ("n_clusters", 100), ("k", 10), ("k", 50), ("clustering", False),
-        ("prior", False), ("init_from_prior", False),
+        ("prior", False), ("init_from_prior", False), ("reward_scale", 0.005),
     }  # fmt: skip
-    assert len(cells) == 8 * 3  # the default cell of two experiments runs once
+    assert len(cells) == 9 * 3  # the default cell of two experiments runs once
     for matrix in (comparison, ablations):
         assert all(c.config.steps <= 1_000 for c in matrix.cells("smoke"))

@@ -143,6 +143,15 @@ def test_an_action_runs_k_low_level_steps_towards_its_cluster_goal_and_sums_thei
         np.testing.assert_array_equal(high_obs, obs)
         np.testing.assert_array_equal(info["goal"], high.models.clusters.goals[action])
         assert {"stage", "stages_solved", "score", "success", "stage_successes"} <= set(info)
+    # Scaled, the same steps: the reward times the scale, the info's sum unscaled.
+    scaled = ClusterGoalEnv(robotic_env, high.models.low_level, high.models.clusters.goals, K,
+                            reward_scale=0.01)  # fmt: skip
+    scaled.reset(seed=3)
+    for action, (_, reward, *_) in zip(actions, steps, strict=True):
+        _, scaled_reward, *_, scaled_info = scaled.step(action)
+        assert scaled_reward == 0.01 * reward and scaled_info["low_level_reward"] == reward
+    with pytest.raises(ConfigError, match=r"invalid reward_scale=0; valid: > 0"):
+        ClusterGoalEnv(robotic_env, low, high.models.clusters.goals, K, reward_scale=0)
 
 
 def test_the_episode_ends_mid_action_with_fewer_steps_and_stage_successes_are_counted() -> None:

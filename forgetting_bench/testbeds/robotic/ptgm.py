@@ -171,7 +171,7 @@ def high_level_config(config: RoboticConfig, method: MethodConfig, seed: int) ->
     return HighLevelConfig(
         agent=config.agent, n_clusters=p["n_clusters"], k=p["k"], clustering=p["clustering"],
         use_prior=p["prior"], init_from_prior=p["init_from_prior"], target_kl=p["target_kl"],
-        kl_coef=p["kl_coef"], low_level=LowLevelConfig(seed=seed),
+        kl_coef=p["kl_coef"], reward_scale=p["reward_scale"], low_level=LowLevelConfig(seed=seed),
         prior=PriorConfig(k=p["k"], seed=seed), seed=seed,
     )  # fmt: skip
 

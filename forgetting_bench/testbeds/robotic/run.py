@@ -48,6 +48,7 @@ from typing import Any, Literal
 import numpy as np
 import pandas as pd
 import torch
+from stable_baselines3.common.logger import Logger
 
 from forgetting_bench import registry
 from forgetting_bench.agents.families import AgentFamily
@@ -244,8 +245,9 @@ def _run(
     else:
         record, first = resumed
     model = learner.model
-    if work_dir is not None:
-        model.set_logger(make_logger(work_dir / SB3_LOG))
+    # Without a run directory, a logger that writes nowhere (SB3's default makes a folder in
+    # the temporary directory at every learn()).
+    model.set_logger(make_logger(work_dir / SB3_LOG) if work_dir is not None else Logger(None, []))
 
     learner.open_evaluation()  # its own env: training keeps its episode in the training env
     known = [k for k, stage in enumerate(sequence.stages) if stage in sequence.pretrained]
