@@ -373,3 +373,23 @@ def test_without_any_scratch_run_the_report_says_why_there_is_no_forward_transfe
     assert "robotic settings without a scratch reference: 1 — " in _warnings(page)
     assert not (tmp_path / "report" / "tables" / "robotic_forward_transfer.csv").exists()
     assert (tmp_path / "report" / "tables" / "robotic_forgetting.csv").is_file()
+
+
+def test_ablations_of_several_parameters_are_labelled_by_what_differs_from_the_default(
+    tmp_path: Path,
+) -> None:
+    run_ids = _matrix_cells(tmp_path, "bc-memory:smoke")
+    results = load_results(tmp_path)
+    (config,) = [
+        results.configs[r] for r in run_ids
+        if results.configs[r].get("method_params", {}).get("memory_size") == 10_000  # default
+    ]  # fmt: skip
+    for name, params in (("coef", {"coef": 0.5}), ("both", {"coef": 0.5, "memory_size": 100})):
+        changed = {**config, "method_params": {**config["method_params"], **params}}
+        _write(tmp_path, f"robotic-bc-{name}", changed, LEVEL["bc"])
+    (setting,) = find_settings(load_results(tmp_path))
+    assert setting.labels[:2] == ("scratch", "finetune")
+    assert set(setting.labels[2:]) == {
+        "bc", "bc (memory_size=100)", "bc (memory_size=1000)", "bc (coef=0.5)",
+        "bc (coef=0.5, memory_size=100)",
+    }  # fmt: skip

@@ -184,9 +184,8 @@ def check_ptgm(config: RoboticConfig, method: MethodConfig) -> None:
     """Refuse a PTGM cell the config cannot make, in one line naming the value."""
     name = method.name
     if config.agent not in AGENTS:
-        raise ConfigError(
-            f"method {name!r} runs its high level as agent sac or ppo; got agent={config.agent!r}"
-        )
+        valid = "; ".join(f"{agent}: {what}" for agent, what in AGENTS.items())
+        raise ConfigError(f"method {name!r}: invalid agent={config.agent!r}; valid: {valid}")
     require(
         config.pretrain in ("play", "play+critic"),
         f"method {name!r} learns from play data: invalid pretrain={config.pretrain!r}; valid: "

@@ -5,7 +5,9 @@
 A *setting* is a set of complete ``robotic`` runs that share every parameter and the recorded
 task sequence: methods are compared within a setting. A method is shown there under its *label*:
 its name, with the method parameters (``config.json``'s ``method_params``) that vary among its
-runs in the setting, so that a grid over one keeps its cells apart (``bc (memory_size=100)``).
+runs in the setting, so that a grid over one keeps its cells apart (``bc (memory_size=100)``);
+where several vary (ablations), only those off the method's default (``ptgm (prior=False)``, and
+``ptgm`` for the defaults).
 A setting's forward-transfer *reference* is paired explicitly: the ``scratch`` runs on the same
 sequence that differ from the setting only in parameters a scratch run does not depend on
 (``SCRATCH_IGNORES`` of :mod:`forgetting_bench.testbeds.robotic.run`, e.g. ``reset_last_layer``,
@@ -29,6 +31,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from forgetting_bench import registry
 from forgetting_bench.errors import ForgettingBenchError, RunDirectoryError
 from forgetting_bench.metrics.bootstrap import bootstrap_ci
 from forgetting_bench.metrics.transfer import auc, forward_transfer
@@ -198,18 +201,36 @@ def find_settings(results: Results) -> list[Setting]:
 
 def _labelled(runs: pd.DataFrame, results: Results) -> tuple[pd.DataFrame, tuple[str, ...]]:
     """``runs`` with each one's label (its method, and the method parameters that vary among the
-    runs of that method: ``bc (memory_size=100)``), and the labels in order."""
+    runs of that method: ``bc (memory_size=100)``; where several vary, only those off the
+    method's default, ``ptgm (prior=False)`` and ``ptgm`` for the defaults), and the labels in
+    order."""
     labels: dict[str, str] = {}
     order: dict[str, tuple] = {}
     for method, group in runs.groupby("method"):
         params = {r: results.configs[r].get("method_params", {}) for r in group["run_id"]}
         varying = _varying(list(params.values()))
+        # One swept parameter is always shown; of several (ablations), those off the default.
+        defaults = _defaults(str(method)) if len(varying) > 1 else {}
         for run_id, values in params.items():
-            shown = ", ".join(f"{k}={values.get(k)}" for k in varying)
+            shown = ", ".join(
+                f"{k}={values.get(k)}"
+                for k in varying
+                if k not in defaults or values.get(k) != defaults[k]
+            )
             labels[run_id] = f"{method} ({shown})" if shown else str(method)
             key = _sort_key([values.get(k) for k in varying])
-            order[labels[run_id]] = (ORDER.get(str(method), len(ORDER)), str(method), key)
+            # The defaults first, then by how many parameters are off them, then by value.
+            off = sum(k in defaults and values.get(k) != defaults[k] for k in varying)
+            order[labels[run_id]] = (ORDER.get(str(method), len(ORDER)), str(method), off, key)
     return runs.assign(label=runs["run_id"].map(labels)), tuple(sorted(order, key=order.get))
+
+
+def _defaults(method: str) -> dict[str, Any]:
+    """The registered method's parameter defaults (none for a method not registered here, a
+    plugin's say: then every varying parameter is shown)."""
+    if method not in registry.methods:
+        return {}
+    return {name: p.default for name, p in registry.methods[method].parameters().items()}
 
 
 def _reference(setting: Setting, settings: list[Setting]) -> Reference | None:
