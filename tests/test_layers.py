@@ -24,6 +24,7 @@ LAYERS: dict[str, int] = {
     "methods": 3,
     "agents": 4,
     "ptgm": 4,  # PTGM's play data, models and high level (which use the agents)
+    "vpt": 4,  # VPT's inverse dynamics model (which uses PTGM's trajectory format)
     "runs": 5,
     "report": 6,
     "testbeds": 7,

@@ -104,10 +104,10 @@ def _pretrain_counting_builds(cache: str, barrier) -> None:
     in ``cache/builds.txt``."""
     build = pretrained._build
 
-    def counted(config: PretrainConfig, out: Path) -> None:
+    def counted(config: PretrainConfig, out: Path, cache_dir: Path) -> None:
         with open(Path(cache) / "builds.txt", "a") as log:
             log.write(f"{os.getpid()}\n")
-        build(config, out)
+        build(config, out, cache_dir)
 
     pretrained._build = counted
     barrier.wait()

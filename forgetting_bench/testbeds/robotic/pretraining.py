@@ -28,6 +28,7 @@ from torch.nn import functional as F
 
 from forgetting_bench.agents.networks import MultiHeadActor
 from forgetting_bench.errors import CheckpointError
+from forgetting_bench.ptgm.data import PlayData
 from forgetting_bench.regularisers.base import PretrainData
 from forgetting_bench.regularisers.functional import SB3PolicyPath, residual_nll
 from forgetting_bench.storage import atomic_write_arrays
@@ -82,36 +83,64 @@ class Transitions:
             raise CheckpointError(f"cannot read transitions {str(path)!r}: {error}") from None
 
 
+def play_episodes(
+    env: StitchedEnv,
+    act: Callable[[np.ndarray], np.ndarray],
+    seeds: Sequence[int],
+    metadata: dict | None = None,
+    label: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> PlayData:
+    """Play one episode per seed of ``seeds`` (its ``reset`` seed) choosing actions with
+    ``act(obs)``; the steps in the project's trajectory format, each episode's success as
+    ``episode_info["success"]`` (``metadata`` says where they come from) and, with ``label``,
+    ``step_info["label"]``: ``label(obs)`` of every state, as the env gave it."""
+    rows: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next", "term", "trunc")}
+    labels, success = [], []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            action = np.asarray(act(obs), dtype=np.float32)
+            if label is not None:
+                labels.append(label(obs))
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            timeout = truncated and not terminated
+            for key, value in zip(
+                rows, (obs, action, reward, next_obs, terminated, timeout), strict=True
+            ):
+                rows[key].append(value)
+            obs, done = next_obs, terminated or truncated
+        success.append(info["success"])
+    return PlayData(
+        observations=np.asarray(rows["obs"], np.float32),
+        actions=np.asarray(rows["act"], np.float32),
+        rewards=np.asarray(rows["rew"], np.float32),
+        next_observations=np.asarray(rows["next"], np.float32),
+        terminals=np.asarray(rows["term"], bool),
+        timeouts=np.asarray(rows["trunc"], bool),
+        metadata=dict(metadata or {}),
+        step_info={"label": np.asarray(labels, np.float32)} if label is not None else {},
+        episode_info={"success": np.asarray(success, bool)},
+    )
+
+
 def collect_transitions(
     env: StitchedEnv,
     act: Callable[[np.ndarray], np.ndarray],
     seeds: Sequence[int],
 ) -> Transitions:
     """Play one episode per seed of ``seeds`` (its ``reset`` seed) choosing actions with
-    ``act(obs)``; record the transitions and the clean scripted-expert action at every state."""
-    expert = SequenceExpert(env)
-    rows: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next", "term", "expert")}
-    success = []
-    for seed in seeds:
-        obs, _ = env.reset(seed=seed)
-        done = False
-        while not done:
-            action = np.asarray(act(obs), dtype=np.float32)
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            for key, value in zip(
-                rows, (obs, action, reward, next_obs, terminated, expert(obs)), strict=True
-            ):
-                rows[key].append(value)
-            obs, done = next_obs, terminated or truncated
-        success.append(info["success"])
+    ``act(obs)`` (:func:`play_episodes`); record the transitions and the clean scripted-expert
+    action at every state."""
+    played = play_episodes(env, act, seeds, label=SequenceExpert(env))
     return Transitions(
-        observations=np.asarray(rows["obs"], np.float32),
-        actions=np.asarray(rows["act"], np.float32),
-        rewards=np.asarray(rows["rew"], np.float32),
-        next_observations=np.asarray(rows["next"], np.float32),
-        terminals=np.asarray(rows["term"], bool),
-        expert_actions=np.asarray(rows["expert"], np.float32),
-        episode_success=np.asarray(success, bool),
+        observations=played.observations,
+        actions=played.actions,
+        rewards=played.rewards,
+        next_observations=played.next_observations,
+        terminals=played.terminals,
+        expert_actions=played.step_info["label"],
+        episode_success=played.episode_info["success"],
     )
 
 
