@@ -79,6 +79,25 @@ def test_bc_then_the_critic_fit_records_its_cost_and_its_check(tmp_path: Path) -
         PretrainConfig(**{**config.__dict__, "agent": "ppo"})
 
 
+def test_vpt_clones_the_idm_s_pseudo_labels_of_bc_s_episodes(tmp_path: Path) -> None:
+    """VPT's foundation learns from bc's noisy-expert episodes with only the first two labelled;
+    its comparisons clone the actions taken in all of them or in the labelled two alone."""
+    vpt = PretrainConfig(**{**TINY.__dict__, "method": "vpt", "expert_episodes": 4,
+                            "labelled_episodes": 2, "sac_steps": 0})  # fmt: skip
+    summary = pretrain(vpt, tmp_path).summary
+    idm = summary["idm"]
+    assert idm["labelled_steps"] > 0 and idm["unlabelled_steps"] > 0
+    assert 0 < idm["pseudo_label_mse"] < 1 and "bc_final_loss" in summary
+    for method in ("vpt-true", "vpt-labelled"):
+        other = PretrainConfig(**{**vpt.__dict__, "method": method})
+        assert other.key != vpt.key and "idm" not in pretrain(other, tmp_path).summary
+    bad = r"invalid labelled_episodes=4; valid: 2 \.\. expert_episodes - 1 = 3"
+    with pytest.raises(ConfigError, match=bad):
+        PretrainConfig(**{**vpt.__dict__, "labelled_episodes": 4})
+    with pytest.raises(ConfigError, match="invalid pretrain method='vpt\\+critic' for agent 'ppo'"):
+        PretrainConfig(**{**vpt.__dict__, "method": "vpt+critic", "agent": "ppo"})
+
+
 def test_an_incomplete_artefact_is_redone_and_bad_ones_refused(cache: Path, tmp_path: Path) -> None:
     other = PretrainConfig(**{**TINY.__dict__, "method": "bc", "seed": 1})
     (cache / other.key).mkdir()

@@ -16,7 +16,15 @@ the same pre-training reuses one model. Methods (SPEC §1.3, issue 4):
 - ``play``, ``play+critic``: BC of the actions of task-agnostic play data (PTGM's dataset,
   :mod:`.play`: ``expert_episodes`` episodes of the whole sequence, seeded ``seed``, from the
   same cache), then for ``play+critic`` the critic fitted as for ``bc+critic``: the
-  BC-finetune baseline of PTGM (issue 13), pre-trained on exactly the data PTGM learns from.
+  BC-finetune baseline of PTGM (issue 13), pre-trained on exactly the data PTGM learns from;
+- ``vpt``, ``vpt+critic``: VPT's foundation policy (SPEC §3.4, issue 14): the same noisy-expert
+  episodes as ``bc``, of which only the first ``labelled_episodes`` keep their actions (those
+  taken, noise included); an inverse dynamics model (:mod:`forgetting_bench.vpt.idm`, window
+  ``idm_window``) learns from them and pseudo-labels every episode, and BC clones the
+  pseudo-labels (then for ``vpt+critic`` the critic is fitted). For comparison, ``vpt-true``
+  clones the actions taken in every episode (the labels the IDM tries to recover) and
+  ``vpt-labelled`` those of the labelled episodes alone (VPT's baseline: BC on the small
+  labelled set). The summary's ``idm`` says how the IDM did.
 
 For a SAC agent the summary's ``critic`` says how well the critic predicts the Monte-Carlo
 returns of π_pre on the retained episodes (:func:`~.pretraining.critic_check`), which it was
@@ -82,23 +90,29 @@ from forgetting_bench.testbeds.robotic.pretraining import (
     collect_transitions,
     critic_check,
     fit_critic,
+    noisy_expert,
+    play_episodes,
     stage_success,
 )
 from forgetting_bench.testbeds.robotic.sequences import load_sequence
+from forgetting_bench.testbeds.robotic.vpt_data import split_labelled
 from forgetting_bench.testbeds.stitched import StitchedEnv
+from forgetting_bench.vpt.idm import IDMConfig, pseudo_label, train_idm
 
 CODE = (
     "agents", "regularisers/base.py", "regularisers/functional.py", "seeding.py",
-    "testbeds/stitched.py",
+    "testbeds/stitched.py", "vpt", "ptgm/data.py", "ptgm/goals.py", "ptgm/training.py",
     *(f"testbeds/robotic/{name}.py" for name in (
-        "env", "metaworld_stages", "sequences", "check", "pretraining", "pretrained",
+        "env", "metaworld_stages", "sequences", "check", "pretraining", "pretrained", "play",
+        "vpt_data",
     )),
 )  # fmt: skip
 """The package code an artefact depends on (:func:`~forgetting_bench.provenance.code_fingerprint`
 of these is in its key): the agents (the networks, SAC and PPO, the agent families), the
 regulariser base class that their training steps call, the functional pieces BC uses (the
 policy paths, the spread's loss), the seed derivation, the stitched env,
-the Meta-World stages and their scripted experts, and the pre-training code. Whole subpackages
+the Meta-World stages and their scripted experts, the pre-training code, and VPT's inverse
+dynamics model with the trajectory format and training loop it uses. Whole subpackages
 where a module would do: a needless rebuild costs minutes, a stale artefact silently wrong
 results."""
 
@@ -116,11 +130,15 @@ SEED_PURPOSES = {
     "pretrain/critic-episodes": "the reset seed of each episode of the BC policy the critic is "
     "fitted on (bc+critic)",
     "pretrain/critic-batches": "the order of the critic fit's minibatches (bc+critic)",
+    "pretrain/idm": "the inverse dynamics model's split, initialisation and batches (vpt)",
 }
 """The :func:`~forgetting_bench.seeding.derive_seed` purposes of a pre-training (stable names:
 renaming one changes the numbers)."""
 
-METHODS = ("bc", "sac", "bc+sac", "bc+critic", "play", "play+critic")
+METHODS = (
+    "bc", "sac", "bc+sac", "bc+critic", "play", "play+critic", "vpt", "vpt+critic", "vpt-true",
+    "vpt-labelled",
+)  # fmt: skip
 """The pre-training methods (:attr:`PretrainConfig.method`)."""
 
 FILES = ("config.json", "model.zip", "summary.json", "transitions.npz")
@@ -135,9 +153,12 @@ class PretrainConfig:
     """The sequence whose ``pretrained`` stages are learnt (one-hot of the whole sequence)."""
     agent: str = "sac"
     """The agent family: ``sac`` (the CW network) or ``ppo`` (SB3's MLP actor-critic)."""
-    method: Literal["bc", "sac", "bc+sac", "bc+critic", "play", "play+critic"] = "bc"
-    """BC from the scripted experts, SAC, BC then SAC, BC then the critic fitted to it, or BC
-    from play data (then the critic fitted)."""
+    method: Literal[
+        "bc", "sac", "bc+sac", "bc+critic", "play", "play+critic", "vpt", "vpt+critic",
+        "vpt-true", "vpt-labelled",
+    ] = "bc"  # fmt: skip
+    """BC from the scripted experts, SAC, BC then SAC, BC then the critic fitted to it, BC from
+    play data (then the critic fitted), or VPT's foundation and its two comparisons."""
     width: int = 256
     """Width of the CW trunk."""
     depth: int = 4
@@ -160,6 +181,10 @@ class PretrainConfig:
     """SAC steps between evaluations."""
     eval_episodes: int = 10
     """Episodes per stage and evaluation."""
+    labelled_episodes: int = 10
+    """VPT: the episodes (the first of ``expert_episodes``) whose actions are known."""
+    idm_window: int = 2
+    """VPT: w, the inverse dynamics model sees s_{t−w} .. s_{t+w}."""
     retained_episodes: int = 50
     """Episodes of the pre-trained policy whose transitions are kept for BC, EWC and EM."""
     seed: int = 0
@@ -170,9 +195,11 @@ class PretrainConfig:
         require(
             self.method in METHODS, f"invalid method={self.method!r}; valid: {', '.join(METHODS)}"
         )
+        needs_sac = "sac" in self.method or self.method.endswith("+critic")
         require(
-            self.method in ("bc", "play") or isinstance(registry.families[self.agent], SACFamily),
-            f"invalid pretrain method={self.method!r} for agent {self.agent!r}; valid: bc, play "
+            not needs_sac or isinstance(registry.families[self.agent], SACFamily),
+            f"invalid pretrain method={self.method!r} for agent {self.agent!r}; valid: "
+            f"{', '.join(m for m in METHODS if 'sac' not in m and '+critic' not in m)} "
             "(SAC pre-training and the critic fit need a SAC agent)",
         )
         counts = ("width", "depth", "expert_episodes", "bc_epochs", "eval_every", "eval_episodes",
@@ -183,6 +210,12 @@ class PretrainConfig:
             )
         require(self.sac_steps >= 0, f"invalid sac_steps={self.sac_steps!r}; valid: >= 0")
         require(self.seed >= 0, f"invalid seed={self.seed!r}; valid: >= 0")
+        require(
+            not self.method.startswith("vpt") or 2 <= self.labelled_episodes < self.expert_episodes,
+            f"invalid labelled_episodes={self.labelled_episodes!r}; valid: 2 .. "
+            f"expert_episodes - 1 = {self.expert_episodes - 1}",
+        )
+        require(self.idm_window >= 0, f"invalid idm_window={self.idm_window!r}; valid: >= 0")
         require(self.expert_noise >= 0, f"invalid expert_noise={self.expert_noise!r}; valid: >= 0")
         require(0 < self.target_success <= 1, f"invalid target_success={self.target_success!r}")
 
@@ -274,6 +307,38 @@ def _policy(model: RegularisedAlgorithm) -> Any:
     return model.policy if isinstance(model.policy, ActorCriticPolicy) else model.actor
 
 
+def _bc_data(
+    config: PretrainConfig, env: StitchedEnv, cache: Path, summary: dict
+) -> tuple[np.ndarray, np.ndarray]:
+    """What BC fits for the config's method: ``(observations, target actions)``."""
+    if config.from_play:
+        play = play_data(config.play_config(), cache).load()
+        return play.observations, play.actions
+    seeds = config.seeds("pretrain/expert-episodes", config.expert_episodes)
+    noise_seed = config.seeds("pretrain/expert-noise", 1)[0]
+    if not config.method.startswith("vpt"):
+        data = collect_expert_data(env, seeds, config.expert_noise, noise_seed=noise_seed)
+        return data.observations, data.expert_actions
+    # VPT: the same episodes as bc's, their actions as taken (noise included).
+    episodes = play_episodes(env, noisy_expert(env, config.expert_noise, noise_seed), seeds)
+    if config.method == "vpt-true":
+        return episodes.observations, episodes.actions
+    labelled, rest = split_labelled(episodes, config.labelled_episodes)
+    if config.method == "vpt-labelled":
+        return labelled.observations, labelled.actions
+    idm = train_idm(
+        labelled, IDMConfig(window=config.idm_window, seed=config.seeds("pretrain/idm", 1)[0])
+    )
+    labels = pseudo_label(idm.model, episodes)
+    unlabelled = slice(len(labelled), len(episodes))
+    summary["idm"] = {
+        "labelled_steps": len(labelled), "unlabelled_steps": len(rest),
+        "validation_mse": idm.validation_mse, "best_epoch": idm.history.best_epoch,
+        "pseudo_label_mse": float(np.mean((labels[unlabelled] - rest.actions) ** 2)),
+    }  # fmt: skip
+    return episodes.observations, labels
+
+
 def _train(
     config: PretrainConfig, env: StitchedEnv, cache: Path
 ) -> tuple[RegularisedAlgorithm, dict]:
@@ -287,17 +352,7 @@ def _train(
         clock = time.perf_counter()
 
     if config.method != "sac":
-        if config.from_play:
-            play = play_data(config.play_config(), cache).load()
-            observations, targets = play.observations, play.actions
-        else:
-            data = collect_expert_data(
-                env,
-                config.seeds("pretrain/expert-episodes", config.expert_episodes),
-                config.expert_noise,
-                noise_seed=config.seeds("pretrain/expert-noise", 1)[0],
-            )
-            observations, targets = data.observations, data.expert_actions
+        observations, targets = _bc_data(config, env, cache, summary)
         summary["bc_final_loss"] = behavioural_cloning(
             _policy(model), observations, targets, config.bc_epochs,
             seed=config.seeds("pretrain/bc-batches", 1)[0],

@@ -144,12 +144,11 @@ def collect_transitions(
     )
 
 
-def collect_expert_data(
-    env: StitchedEnv, seeds: Sequence[int], noise_std: float = 0.1, noise_seed: int = 0
-) -> Transitions:
-    """Transitions of the scripted expert, one episode per seed of ``seeds``, with Gaussian action
-    noise of ``noise_std`` drawn from a generator seeded ``noise_seed`` (the states then cover
-    the expert's own mistakes), labelled with its clean actions."""
+def noisy_expert(
+    env: StitchedEnv, noise_std: float = 0.1, noise_seed: int = 0
+) -> Callable[[np.ndarray], np.ndarray]:
+    """The scripted expert of ``env``'s stages with Gaussian action noise of ``noise_std``
+    (clipped to [−1, 1]), drawn from one generator seeded ``noise_seed``."""
     expert = SequenceExpert(env)
     rng = np.random.default_rng(noise_seed)
 
@@ -157,7 +156,16 @@ def collect_expert_data(
         action = expert(obs)
         return np.clip(action + rng.normal(0.0, noise_std, action.shape), -1, 1)
 
-    return collect_transitions(env, noisy, seeds)
+    return noisy
+
+
+def collect_expert_data(
+    env: StitchedEnv, seeds: Sequence[int], noise_std: float = 0.1, noise_seed: int = 0
+) -> Transitions:
+    """Transitions of the scripted expert, one episode per seed of ``seeds``, with Gaussian action
+    noise of ``noise_std`` drawn from a generator seeded ``noise_seed`` (the states then cover
+    the expert's own mistakes), labelled with its clean actions."""
+    return collect_transitions(env, noisy_expert(env, noise_std, noise_seed), seeds)
 
 
 Policy = MultiHeadActor | ActorCriticPolicy

@@ -105,9 +105,14 @@ class RoboticConfig:
     """Width of the CW trunk (pre-training uses the same network)."""
     depth: int = 4
     """Layers of the CW trunk."""
-    pretrain: Literal["bc", "sac", "bc+sac", "bc+critic", "play", "play+critic"] = "bc"
+    pretrain: Literal[
+        "bc", "sac", "bc+sac", "bc+critic", "play", "play+critic", "vpt", "vpt+critic",
+        "vpt-true", "vpt-labelled",
+    ] = "bc"  # fmt: skip
     """How the pre-trained stages are learnt (see :mod:`.pretrained`); ``play`` and
-    ``play+critic`` learn from play data, which method ``ptgm`` needs (PTGM learns from it)."""
+    ``play+critic`` learn from play data, which method ``ptgm`` needs (PTGM learns from it);
+    ``vpt*`` is VPT's foundation policy (BC of an inverse dynamics model's pseudo-labels) and
+    its comparisons."""
     pretrain_episodes: int = 100
     """Noisy-expert episodes for BC pre-training (play data's episodes with ``play*``, PTGM's
     too), and episodes of the BC policy for the critic fit (``*+critic``)."""

@@ -17,9 +17,9 @@ from __future__ import annotations
 from forgetting_bench.config import require
 from forgetting_bench.ptgm.data import PlayData
 from forgetting_bench.seeding import derive_seed
-from forgetting_bench.testbeds.robotic.env import SequenceExpert, make_robotic_sequence
+from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
 from forgetting_bench.testbeds.robotic.play import observation_layout
-from forgetting_bench.testbeds.robotic.pretraining import play_episodes
+from forgetting_bench.testbeds.robotic.pretraining import noisy_expert, play_episodes
 
 
 def expert_trajectories(
@@ -34,7 +34,7 @@ def expert_trajectories(
     require(episodes >= 1, f"invalid episodes={episodes!r}; valid: >= 1")
     require(noise_std >= 0, f"invalid noise_std={noise_std!r}; valid: >= 0")
     env = make_robotic_sequence(sequence, stages=stages)
-    expert = SequenceExpert(env, noise_std, seed=derive_seed(seed, "vpt/noise"))
+    expert = noisy_expert(env, noise_std, derive_seed(seed, "vpt/noise"))
     seeds = [derive_seed(seed, "vpt/episode", e) for e in range(episodes)]
     metadata = {
         "source": "forgetting-bench scripted experts (VPT data)", "sequence": sequence,
