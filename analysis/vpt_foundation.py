@@ -1,0 +1,77 @@
+"""VPT's argument on RoboticSequence: the foundation policy cloned from an IDM's pseudo-labels,
+against cloning the true labels of the same observations and the small labelled set alone
+(issue 14, step 3).
+
+For every seed of ``--seeds`` and every pre-training method of :data:`METHODS` it builds (or
+takes from the cache) the pre-trained agent of ``--sequence`` at the laptop presets' network
+(``--width`` × ``--depth``; everything else at ``PretrainConfig``'s defaults, so that a matrix
+of the same settings reuses the artefacts) and reads its per-stage success on the pre-trained
+stages (10 episodes at the end of pre-training) and, for ``vpt``, how the IDM did. Writes
+``OUT/foundation.csv`` and ``OUT/foundation.md``.
+
+    python analysis/vpt_foundation.py [--sequence drawer-close-push-wall] [--seeds 0,1,2]
+        [--width 128] [--depth 4] [--out vpt-foundation] [--cache DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from forgetting_bench.storage import atomic_write_text
+from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, pretrain
+from forgetting_bench.testbeds.robotic.run import cache_dir
+
+METHODS = {
+    "bc": "clean expert actions, all episodes",
+    "vpt-true": "actions taken, all episodes",
+    "vpt": "IDM pseudo-labels, all episodes (10 labelled)",
+    "vpt-labelled": "actions taken, the 10 labelled episodes",
+}
+"""The pre-training methods compared, and what each clones."""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequence", default="drawer-close-push-wall")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--width", type=int, default=128)
+    parser.add_argument("--depth", type=int, default=4)
+    parser.add_argument("--out", type=Path, default=Path("vpt-foundation"))
+    parser.add_argument("--cache", type=Path, default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    rows = []
+    for seed in map(int, args.seeds.split(",")):
+        for method, clones in METHODS.items():
+            config = PretrainConfig(
+                sequence=args.sequence, method=method, width=args.width, depth=args.depth,
+                seed=seed,
+            )  # fmt: skip
+            summary = pretrain(config, args.cache or cache_dir()).summary
+            idm = summary.get("idm", {})
+            rows.append({
+                "seed": seed, "method": method, "clones": clones,
+                **{f"success {stage}": v for stage, v in summary["stage_success"].items()},
+                "bc loss": summary["bc_final_loss"],
+                "idm pseudo-label mse": idm.get("pseudo_label_mse"),
+                "seconds": summary["wall_seconds"],
+            })  # fmt: skip
+            print(rows[-1])
+    table = pd.DataFrame(rows)
+    args.out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(args.out / "foundation.csv", index=False)
+    numbers = [c for c in table.columns if c.startswith("success") or c in ("bc loss",)]
+    summary = table.groupby("method", sort=False)[numbers].agg(
+        lambda v: f"{v.mean():.3g} [{v.min():.3g}, {v.max():.3g}]"
+    )
+    summary.insert(0, "clones", [METHODS[m] for m in summary.index])
+    atomic_write_text(args.out / "foundation.md", summary.to_markdown() + "\n")
+    print(summary.to_markdown())
+
+
+if __name__ == "__main__":
+    main()
