@@ -193,8 +193,8 @@ EPISODIC_MEMORY = Method(
 )
 
 PTGM = Method(
-    "PTGM: a high-level agent choosing goals for frozen play-data skills, pulled towards the "
-    "goal prior (SPEC §3.3)",
+    "PTGM (Yuan et al., ICLR 2024): a high-level agent choosing goals for frozen play-data "
+    "skills, pulled towards the goal prior",
     start="play",
     options=(
         Parameter("n_clusters", int, 50, "N, the high level's goals (PTGM Kitchen: 50)"),

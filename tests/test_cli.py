@@ -100,7 +100,7 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
         (
             ["run", "nope", "--out", "{out}"],
             "unknown matrix 'nope'; known: bc-memory, main, network-size, other-sequences, "
-            "ppo, prefix, reset-last-layer, toy",
+            "ppo, prefix, ptgm, ptgm-ablations, reset-last-layer, toy",
         ),
         (
             ["run", "toy:nope", "--out", "{out}"],
