@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from forgetting_bench.config import require
 from forgetting_bench.errors import CheckpointError
 from forgetting_bench.storage import atomic_write_arrays, to_json
 
@@ -112,6 +113,21 @@ class PlayData:
     def episode(self, index: int) -> slice:
         """The rows of episode ``index``."""
         return slice(int(self.episode_starts[index]), int(self.episode_ends[index]) + 1)
+
+    def episodes_between(self, first: int, stop: int) -> PlayData:
+        """Episodes ``first .. stop − 1`` as data of their own: their rows of every step array
+        and of ``step_info``, their rows of ``episode_info``, the same metadata."""
+        require(
+            0 <= first < stop <= self.episodes,
+            f"invalid episodes {first}..{stop - 1}; valid: within 0..{self.episodes - 1}",
+        )
+        rows = slice(int(self.episode_starts[first]), int(self.episode_ends[stop - 1]) + 1)
+        return PlayData(
+            **{name: getattr(self, name)[rows] for name in STEP_ARRAYS},
+            metadata=self.metadata,
+            step_info={name: value[rows] for name, value in self.step_info.items()},
+            episode_info={name: value[first:stop] for name, value in self.episode_info.items()},
+        )
 
     def future_observations(self, t: np.ndarray, k: np.ndarray | int) -> np.ndarray:
         """s_{t+k} for rows ``t`` (in the same episode): ``next_observations[t + k - 1]``.

@@ -28,5 +28,8 @@ def test_noisy_expert_episodes_are_whole_trajectories_of_the_pretrained_stages()
     labelled, rest = split_labelled(data, 1)
     assert (labelled.episodes, rest.episodes) == (1, 2)
     np.testing.assert_array_equal(rest.observations, data.observations[data.episode_starts[1] :])
+    np.testing.assert_array_equal(  # each part keeps its episodes' records
+        rest.episode_info["success"], data.episode_info["success"][1:]
+    )
     with pytest.raises(ConfigError, match=r"invalid labelled=3; valid: 1\.\.2 \(of 3\)"):
         split_labelled(data, 3)

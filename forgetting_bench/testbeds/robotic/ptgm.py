@@ -61,15 +61,10 @@ from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.probes import cka_per_layer
 from forgetting_bench.provenance import code_fingerprint, package_versions
 from forgetting_bench.ptgm.goals import GoalSpace
-from forgetting_bench.ptgm.high_level import (
-    HighLevelConfig,
-    high_level_env,
-    make_agent,
-    train_high_level_models,
-)
+from forgetting_bench.ptgm.high_level import HighLevelConfig, high_level_env, make_agent
 from forgetting_bench.ptgm.low_level import LowLevelConfig
 from forgetting_bench.ptgm.models import FILES as MODEL_FILES
-from forgetting_bench.ptgm.models import PTGMModels
+from forgetting_bench.ptgm.models import PTGMModels, train_models
 from forgetting_bench.ptgm.prior import PriorConfig
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_text, cached_build, content_key
@@ -132,14 +127,6 @@ class ModelsConfig:
     def key(self) -> str:
         return content_key(self.key_inputs())
 
-    def high_level(self) -> HighLevelConfig:
-        """A high-level config that trains these models (its agent settings do not matter)."""
-        return HighLevelConfig(
-            n_clusters=self.n_clusters or 1, clustering=self.n_clusters is not None,
-            k=self.prior.k, cluster_sample=self.cluster_sample, low_level=self.low_level,
-            prior=self.prior, net_arch=self.prior.net_arch, seed=self.seed,
-        )  # fmt: skip
-
 
 def ptgm_models(config: ModelsConfig, cache: Path) -> PTGMModels:
     """The models of ``config``: from ``cache/ptgm-models/<key>/`` if whole there, else trained
@@ -155,7 +142,10 @@ def ptgm_models(config: ModelsConfig, cache: Path) -> PTGMModels:
 def _build(config: ModelsConfig, cache: Path, out: Path) -> None:
     start = time.perf_counter()
     data = play_data(config.play, cache).load()
-    models = train_high_level_models(data, config.high_level(), GoalSpace.of(data))
+    c = config
+    models = train_models(
+        data, GoalSpace.of(data), c.n_clusters, c.low_level, c.prior, c.seed, c.cluster_sample
+    )
     inputs = config.key_inputs()
     models.summary.update(
         wall_seconds=round(time.perf_counter() - start, 2), key=content_key(inputs),

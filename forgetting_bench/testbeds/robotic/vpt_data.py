@@ -51,13 +51,4 @@ def split_labelled(data: PlayData, labelled: int) -> tuple[PlayData, PlayData]:
         1 <= labelled < data.episodes,
         f"invalid labelled={labelled!r}; valid: 1..{data.episodes - 1} (of {data.episodes})",
     )
-    cut = int(data.episode_starts[labelled])
-    return _rows(data, slice(0, cut)), _rows(data, slice(cut, len(data)))
-
-
-def _rows(data: PlayData, rows: slice) -> PlayData:
-    return PlayData(
-        observations=data.observations[rows], actions=data.actions[rows],
-        rewards=data.rewards[rows], next_observations=data.next_observations[rows],
-        terminals=data.terminals[rows], timeouts=data.timeouts[rows], metadata=data.metadata,
-    )  # fmt: skip
+    return data.episodes_between(0, labelled), data.episodes_between(labelled, data.episodes)
