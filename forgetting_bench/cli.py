@@ -458,9 +458,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_play_data(args: argparse.Namespace) -> int:
-    from forgetting_bench.storage import atomic_copy
+    from forgetting_bench.storage import atomic_copy, cache_dir
     from forgetting_bench.testbeds.robotic.play import PlayConfig, play_data
-    from forgetting_bench.testbeds.robotic.run import cache_dir
     from forgetting_bench.testbeds.robotic.sequences import load_sequence
 
     config = _config_from_args(PlayConfig, args)

@@ -205,6 +205,7 @@ testbeds: Registry[Any] = Registry(
         "mdp": "forgetting_bench.testbeds.mdp.testbed:TESTBED",
         "apple": "forgetting_bench.testbeds.apple.testbed:TESTBED",
         "robotic": "forgetting_bench.testbeds.robotic.testbed:TESTBED",
+        "minigrid": "forgetting_bench.testbeds.minigrid.testbed:TESTBED",
     },
 )
 """Testbeds (:class:`~forgetting_bench.testbeds.Testbed`)."""

@@ -233,3 +233,10 @@ def cached_build(
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     return final
+
+
+def cache_dir() -> Path:
+    """Where pre-trained models (and PTGM's play data, under ``play-data/``) are cached:
+    ``$FORGETTING_BENCH_CACHE`` or ``~/.cache/forgetting-bench/pretrained``."""
+    default = Path.home() / ".cache" / "forgetting-bench" / "pretrained"
+    return Path(os.environ.get("FORGETTING_BENCH_CACHE", default))

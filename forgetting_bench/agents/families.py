@@ -37,6 +37,7 @@ from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.probes import expert_log_likelihood
 from forgetting_bench.regularisers.base import PretrainData
 from forgetting_bench.regularisers.functional import (
+    CategoricalParams,
     SB3PolicyPath,
     SB3ValuePath,
     gaussian_log_prob,
@@ -168,7 +169,8 @@ class AgentFamily(ABC):
 
     @abstractmethod
     def log_likelihood(self, policy: Any, observations: Tensor, actions: Tensor) -> np.ndarray:
-        """``(n,)`` log π(a | s) (nats) of the ``actions`` (in ``[-1, 1]``) at ``observations``."""
+        """``(n,)`` log π(a | s) (nats) of the ``actions`` at ``observations``: Box actions in
+        ``[-1, 1]``, Discrete ones as indices."""
 
     @abstractmethod
     def probes(self, policy: Any) -> dict[str, Probe]:
@@ -233,8 +235,9 @@ class SACFamily(AgentFamily):
 
 @dataclass(frozen=True)
 class PPOFamily(AgentFamily):
-    """PPO (:class:`~forgetting_bench.agents.ppo.RegularisedPPO`) with a Gaussian policy; the
-    probes read its policy path (``SB3PolicyPath``) and value path (``SB3ValuePath``)."""
+    """PPO (:class:`~forgetting_bench.agents.ppo.RegularisedPPO`) with a Gaussian policy (Box
+    actions) or a categorical one (Discrete actions); the probes read its policy path
+    (``SB3PolicyPath``) and value path (``SB3ValuePath``)."""
 
     @property
     def off_policy(self) -> bool:
@@ -253,8 +256,12 @@ class PPOFamily(AgentFamily):
 
     def log_likelihood(self, policy: Any, observations: Tensor, actions: Tensor) -> np.ndarray:
         with torch.no_grad():
-            mean, log_std = SB3PolicyPath(policy)(observations)
-            return gaussian_log_prob(mean, log_std, actions).cpu().numpy()
+            params = SB3PolicyPath(policy)(observations)
+            if isinstance(params, CategoricalParams):  # actions: (n,) or (n, 1) indices
+                log_p = torch.log_softmax(params.logits, dim=-1)
+                index = actions.reshape(-1, 1).long()
+                return log_p.gather(1, index).squeeze(1).cpu().numpy()
+            return gaussian_log_prob(params.mean, params.log_std, actions).cpu().numpy()
 
     def probes(self, policy: Any) -> dict[str, Probe]:
         return {

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from forgetting_bench.metrics.cka import linear_cka
 from forgetting_bench.regularisers.functional import (
     DistParams,
-    diag_gaussian_kl,
+    kl,
     sb3_gaussian_params,
     squashed_gaussian_log_prob,
 )
@@ -53,12 +53,9 @@ def kl_from_prior(
     observations: Tensor,
     dist_params: DistParams = sb3_gaussian_params,
 ) -> float:
-    """Mean over ``observations`` of ``KL(π_prior ‖ π_actor)`` (pre-tanh, nats)."""
-    return float(
-        diag_gaussian_kl(
-            *dist_params(prior, observations), *dist_params(actor, observations)
-        ).mean()
-    )
+    """Mean over ``observations`` of ``KL(π_prior ‖ π_actor)`` (nats): of the pre-tanh
+    Gaussians, or of the categoricals of a discrete policy."""
+    return float(kl(dist_params(prior, observations), dist_params(actor, observations)).mean())
 
 
 @contextmanager

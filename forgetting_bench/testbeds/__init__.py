@@ -5,11 +5,13 @@ report section, registered in :data:`forgetting_bench.registry.testbeds`.
 ``mdp/``        the two-state MDP of FPC Fig. 2 and App. A (exact gradient ascent)
 ``apple/``      AppleRetrieval of FPC App. A.1 (its env, REINFORCE)
 ``robotic/``    RoboticSequence of FPC §3 (Meta-World stages stitched into one episode, SAC or PPO)
+``minigrid/``   MiniGrid multi-room state coverage (FPC's Montezuma setting at CPU scale, PPO)
 ``stitched.py`` :class:`~forgetting_bench.testbeds.stitched.StitchedEnv`, which stitches stages
 ==============  ===========================================================================
 
 Importing this package registers the gymnasium ids (by entry-point strings, importing no env):
-``forgetting_bench/AppleRetrieval-v0``, and ``forgetting_bench/RoboticSequence-<name>-v<version>``
+``forgetting_bench/AppleRetrieval-v0``, ``forgetting_bench/MultiRoomCoverage-v0`` (which needs the
+``minigrid`` extra), and ``forgetting_bench/RoboticSequence-<name>-v<version>``
 for every shipped sequence (the id's version is the sequence file's, bumped whenever the env's
 behaviour changes).
 """
@@ -60,6 +62,10 @@ class Testbed:
         return self.methods is None or method in self.methods
 
 
+MULTIROOM_ID = "forgetting_bench/MultiRoomCoverage-v0"
+"""The gymnasium id of :class:`~forgetting_bench.testbeds.minigrid.env.MultiRoomCoverageEnv`."""
+
+
 def robotic_sequence_id(name: str) -> str:
     """The gymnasium id of shipped sequence ``name``."""
     return f"forgetting_bench/RoboticSequence-{name}-v{load_sequence(name).version}"
@@ -67,7 +73,8 @@ def robotic_sequence_id(name: str) -> str:
 
 def _register_envs() -> None:
     apple = ("forgetting_bench.testbeds.apple.env:AppleRetrievalEnv", {})
-    ids = {"forgetting_bench/AppleRetrieval-v0": apple}
+    multiroom = ("forgetting_bench.testbeds.minigrid.env:MultiRoomCoverageEnv", {})
+    ids = {"forgetting_bench/AppleRetrieval-v0": apple, MULTIROOM_ID: multiroom}
     for name in shipped_sequences():
         ids[robotic_sequence_id(name)] = (
             "forgetting_bench.testbeds.robotic.env:make_robotic_sequence",

@@ -37,11 +37,8 @@ whole-sequence episode ``e``.
 from __future__ import annotations
 
 import copy
-import json
-import os
 import shutil
-import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -53,9 +50,8 @@ from stable_baselines3.common.logger import Logger
 from forgetting_bench import registry
 from forgetting_bench.agents.families import AgentFamily
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
-from forgetting_bench.agents.sb3_logging import make_logger, truncate_log
+from forgetting_bench.agents.sb3_logging import make_logger
 from forgetting_bench.config import require
-from forgetting_bench.errors import CheckpointError
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.cka import linear_cka
 from forgetting_bench.metrics.forgetting import forgetting
@@ -63,9 +59,10 @@ from forgetting_bench.metrics.probes import ACTIVATIONS, cka_per_layer, kl_from_
 from forgetting_bench.regularisers.functional import sb3_dist_params
 from forgetting_bench.runs.checkpoints import Checkpoints
 from forgetting_bench.runs.result import RunResult
+from forgetting_bench.runs.resume import Record, resume
 from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
 from forgetting_bench.seeding import derive_seed
-from forgetting_bench.storage import atomic_write_text
+from forgetting_bench.storage import cache_dir
 from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
 from forgetting_bench.testbeds.robotic.learner import Learner, evaluation_seeds, success_row
 from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, pretrain
@@ -179,13 +176,6 @@ class RoboticConfig:
         )  # fmt: skip
 
 
-def cache_dir() -> Path:
-    """Where pre-trained models (and PTGM's play data, under ``play-data/``) are cached:
-    ``$FORGETTING_BENCH_CACHE`` or ``~/.cache/forgetting-bench/pretrained``."""
-    default = Path.home() / ".cache" / "forgetting-bench" / "pretrained"
-    return Path(os.environ.get("FORGETTING_BENCH_CACHE", default))
-
-
 def resolved(config: RoboticConfig) -> dict:
     """What the config's names stand for when the cell is made, recorded in its ``config.json``
     (a report reads the stages from there, not from today's sequence files): the sequence, and
@@ -255,7 +245,7 @@ def _run(
         if method.from_play
         else FamilyLearner(config, seed, method)
     )
-    resumed = _resume(learner, config, work_dir) if work_dir is not None else None
+    resumed = resume(learner.resume, work_dir, config.eval_every) if work_dir is not None else None
     if resumed is None:
         learner.start()
         record, first = Record(), 0
@@ -347,63 +337,6 @@ def _settings(
     """The agent's keyword arguments: the config's values of the family's options."""
     options = {name: getattr(config, name) for name in family.options}
     return family.settings(method, seed=seed, **options)
-
-
-def _resume(learner: Learner, config: RoboticConfig, work_dir: Path) -> tuple[Record, int] | None:
-    """Resume ``learner`` from the newest checkpoint in ``work_dir`` that is whole and loads,
-    returning its record and next step; damaged or unloadable ones are discarded (saying so).
-    None: start afresh."""
-    checkpoints = Checkpoints(work_dir / CHECKPOINTS)
-
-    def say(line: str) -> None:
-        print(f"forgetting-bench: {work_dir.name}: {line}", file=sys.stderr)
-
-    for line in checkpoints.discard_damaged():
-        say(line)
-    while (latest := checkpoints.latest()) is not None:
-        done, directory = latest
-        try:
-            learner.resume(directory)
-            record = Record.load(directory)
-        except (CheckpointError, OSError, ValueError, KeyError) as error:
-            say(f"checkpoint {done} does not load ({error}); discarded")
-            checkpoints.discard(done)
-            continue
-        truncate_log(work_dir / SB3_LOG / "progress.csv", done)
-        return record, done + config.eval_every
-    return None
-
-
-@dataclass
-class Record:
-    """What a run has measured so far: a metrics row and, for a learner that has them, the
-    per-state log-likelihoods ``(2, n)`` (the expert's and π_pre's actions) per evaluation
-    point; kept in checkpoints."""
-
-    rows: list[dict] = field(default_factory=list)
-    logliks: list[np.ndarray] = field(default_factory=list)
-
-    def add(self, row: dict, loglik: np.ndarray | None) -> None:
-        self.rows.append(row)
-        if loglik is not None:
-            self.logliks.append(loglik)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        if not self.logliks:
-            return {}
-        stacked = np.stack(self.logliks)
-        return {"expert_loglik": stacked[:, 0], "prior_loglik": stacked[:, 1]}
-
-    def save(self, directory: Path) -> None:
-        atomic_write_text(directory / "rows.json", json.dumps(self.rows))
-        if self.logliks:
-            np.save(directory / "loglik.npy", np.stack(self.logliks))
-
-    @classmethod
-    def load(cls, directory: Path) -> Record:
-        rows = json.loads((directory / "rows.json").read_text(encoding="utf-8"))
-        logliks = directory / "loglik.npy"
-        return cls(rows, list(np.load(logliks)) if logliks.exists() else [])
 
 
 @dataclass(frozen=True)
