@@ -206,6 +206,7 @@ testbeds: Registry[Any] = Registry(
         "apple": "forgetting_bench.testbeds.apple.testbed:TESTBED",
         "robotic": "forgetting_bench.testbeds.robotic.testbed:TESTBED",
         "minigrid": "forgetting_bench.testbeds.minigrid.testbed:TESTBED",
+        "babyai": "forgetting_bench.testbeds.babyai.testbed:TESTBED",
     },
 )
 """Testbeds (:class:`~forgetting_bench.testbeds.Testbed`)."""

@@ -99,8 +99,9 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
     [
         (
             ["run", "nope", "--out", "{out}"],
-            "unknown matrix 'nope'; known: bc-memory, main, network-size, other-sequences, "
-            "ppo, prefix, ptgm, ptgm-ablations, reset-last-layer, toy, vpt, vpt-ppo",
+            "unknown matrix 'nope'; known: babyai, bc-memory, main, minigrid, network-size, "
+            "other-sequences, ppo, prefix, ptgm, ptgm-ablations, reset-last-layer, toy, vpt, "
+            "vpt-ppo",
         ),
         (
             ["run", "toy:nope", "--out", "{out}"],
@@ -244,3 +245,24 @@ def test_a_vpt_smoke_cell_runs_from_its_matrix_and_is_reported(
     assert len(metrics) == 1 + 3 and "cka/actor.layer1" in metrics[0]
     code, _, _ = run(capsys, "report", str(out), "--out", str(tmp_path / "report"))
     assert code == 0 and "| vpt-kl-last" in (tmp_path / "report" / "report.md").read_text()
+
+
+@pytest.mark.parametrize(("matrix", "part"), [("minigrid", "room"), ("babyai", "stage")])
+def test_a_discrete_smoke_matrix_runs_and_is_reported(
+    matrix: str,
+    part: str,
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """minigrid:smoke and babyai:smoke end to end from the CLI: π_pre (PPO from the far rooms;
+    the BabyAI bot's clone), its five methods, and the report's section with its tables and
+    figures."""
+    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    code, printed, _ = run(capsys, "run", f"{matrix}:smoke", "--out", str(out), "--no-progress")
+    assert code == 0 and "5 ran, 0 already complete, 0 failed" in printed
+    code, _, _ = run(capsys, "report", str(out), "--out", str(tmp_path / "report"))
+    page = (tmp_path / "report" / "report.md").read_text()
+    assert code == 0 and f"### {matrix}" in page and f"{matrix}_{part}s.png" in page
+    assert "| kl" in page and "FAR: max drop" in page

@@ -6,14 +6,16 @@ report section, registered in :data:`forgetting_bench.registry.testbeds`.
 ``apple/``      AppleRetrieval of FPC App. A.1 (its env, REINFORCE)
 ``robotic/``    RoboticSequence of FPC §3 (Meta-World stages stitched into one episode, SAC or PPO)
 ``minigrid/``   MiniGrid multi-room state coverage (FPC's Montezuma setting at CPU scale, PPO)
+``babyai/``     BabyAI imperfect cloning (FPC's NetHack setting at CPU scale: the bot's clone, PPO)
+``discrete.py`` what the discrete testbeds share: the PPO cell measured per part (room, stage)
 ``stitched.py`` :class:`~forgetting_bench.testbeds.stitched.StitchedEnv`, which stitches stages
 ==============  ===========================================================================
 
 Importing this package registers the gymnasium ids (by entry-point strings, importing no env):
-``forgetting_bench/AppleRetrieval-v0``, ``forgetting_bench/MultiRoomCoverage-v0`` (which needs the
-``minigrid`` extra), and ``forgetting_bench/RoboticSequence-<name>-v<version>``
-for every shipped sequence (the id's version is the sequence file's, bumped whenever the env's
-behaviour changes).
+``forgetting_bench/AppleRetrieval-v0``, ``forgetting_bench/MultiRoomCoverage-v0`` and
+``forgetting_bench/UnlockPickupStages-v0`` (which need the ``minigrid`` extra), and
+``forgetting_bench/RoboticSequence-<name>-v<version>`` for every shipped sequence (the id's
+version is the sequence file's, bumped whenever the env's behaviour changes).
 """
 
 from __future__ import annotations
@@ -64,6 +66,8 @@ class Testbed:
 
 MULTIROOM_ID = "forgetting_bench/MultiRoomCoverage-v0"
 """The gymnasium id of :class:`~forgetting_bench.testbeds.minigrid.env.MultiRoomCoverageEnv`."""
+UNLOCK_PICKUP_ID = "forgetting_bench/UnlockPickupStages-v0"
+"""The gymnasium id of :class:`~forgetting_bench.testbeds.babyai.env.UnlockPickupStagesEnv`."""
 
 
 def robotic_sequence_id(name: str) -> str:
@@ -73,8 +77,11 @@ def robotic_sequence_id(name: str) -> str:
 
 def _register_envs() -> None:
     apple = ("forgetting_bench.testbeds.apple.env:AppleRetrievalEnv", {})
-    multiroom = ("forgetting_bench.testbeds.minigrid.env:MultiRoomCoverageEnv", {})
-    ids = {"forgetting_bench/AppleRetrieval-v0": apple, MULTIROOM_ID: multiroom}
+    ids = {
+        "forgetting_bench/AppleRetrieval-v0": apple,
+        MULTIROOM_ID: ("forgetting_bench.testbeds.minigrid.env:MultiRoomCoverageEnv", {}),
+        UNLOCK_PICKUP_ID: ("forgetting_bench.testbeds.babyai.env:UnlockPickupStagesEnv", {}),
+    }
     for name in shipped_sequences():
         ids[robotic_sequence_id(name)] = (
             "forgetting_bench.testbeds.robotic.env:make_robotic_sequence",

@@ -1,0 +1,180 @@
+"""One BabyAI imperfect-cloning run (FPC's NetHack setting at CPU scale, SPEC §1.4): a matrix cell
+of testbed ``babyai``.
+
+π_pre is a behavioural clone of the BabyAI bot on :class:`~.env.UnlockPickupStagesEnv`, trained
+on a *cloning budget* (``clone_episodes`` bot episodes, ``clone_epochs`` passes) small enough
+that the clone is imperfect: like FPC's NetHack agent, it errs where its episodes start (stage
+0: fetch the key, CLOSE) more than in the later stages (open the door, fetch the box: FAR),
+whose states vary less. Fine-tuning is PPO from the task's start, with the methods of
+:mod:`forgetting_bench.testbeds.discrete` (BC, EWC and kickstarting regularise towards π_pre
+on the bot's states, which they retain with the bot's actions); each stage is evaluated from the
+states the bot reached at its start, saved (FPC's per-level NetHack evaluation from saved
+games). The clone, its data and its evaluation are a cached artefact shared by every cell of
+the same seed.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from stable_baselines3.common.logger import Logger
+
+from forgetting_bench import registry
+from forgetting_bench.agents.families import PPO_FAMILY
+from forgetting_bench.config import require
+from forgetting_bench.methods import MethodConfig
+from forgetting_bench.seeding import derive_seed
+from forgetting_bench.storage import atomic_write_json, content_key
+from forgetting_bench.testbeds import discrete
+from forgetting_bench.testbeds.babyai.bot import bot_data, stage_states
+from forgetting_bench.testbeds.babyai.env import STAGES, UnlockPickupStagesEnv
+
+CODE = ("testbeds/babyai/env.py", "testbeds/babyai/bot.py", "testbeds/babyai/run.py")
+"""The testbed's code a clone depends on (with :data:`.discrete.CODE`)."""
+
+CLONE_FIELDS = ("layout_seed", "max_steps", "width", "depth", "n_envs", "n_steps",
+                "clone_episodes", "clone_epochs", "eval_episodes")  # fmt: skip
+"""The config fields that shape the clone's artefact (its key)."""
+
+BATCH = 64
+"""BC's minibatch."""
+
+SCRATCH_IGNORES = frozenset({"clone_episodes", "clone_epochs", "probe_states"})
+"""The parameters a ``scratch`` run's success does not depend on."""
+
+
+@dataclass(frozen=True)
+class BabyAIConfig(discrete.DiscreteConfig):
+    """A fine-tuning run of a BabyAI bot's clone on UnlockPickup (module docstring)."""
+
+    layout_seed: int = 0
+    """The seed of the layout (the same for every run seed: seeds vary the agent)."""
+    max_steps: int = 96
+    """The time limit (our choice: the bot takes about 21 steps; BabyAI's would be 288)."""
+    clone_episodes: int = 5
+    """The cloning budget: bot episodes BC learns from (5: about 100 states)."""
+    clone_epochs: int = 200
+    """Passes of BC over them (Adam, lr 1e-3, minibatches of 64)."""
+
+    testbed: ClassVar[str] = "babyai"
+    prefix: ClassVar[str] = "stage"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("max_steps", "clone_episodes"):
+            value = getattr(self, name)
+            require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
+        require(self.clone_epochs >= 0, f"invalid clone_epochs={self.clone_epochs}; valid: >= 0")
+
+    @property
+    def parts(self) -> tuple[str, ...]:
+        return STAGES
+
+    @property
+    def far(self) -> tuple[int, ...]:
+        return (1, 2)
+
+    def make_env(self) -> UnlockPickupStagesEnv:
+        return UnlockPickupStagesEnv(layout_seed=self.layout_seed, max_steps=self.max_steps)
+
+    def training_env(self):
+        return discrete.vector_env(self.make_env, self.n_envs)
+
+    def pretrain(self, seed: int) -> Path:
+        return discrete.cached_artefact(
+            self, seed, CLONE_FIELDS, CODE, lambda inputs, out: _clone(self, seed, inputs, out)
+        )
+
+    def part_success(self, model: Any, seed: int) -> list[float]:
+        """Each stage's success from the states the bot reached at its start, on the bot's
+        episodes of ``eval_episodes`` seeds drawn from ``seed``."""
+        return [
+            discrete.success_rate(model, [UnlockPickupStagesEnv.restore(s) for s in states])
+            for states in _stage_states(self, seed)
+        ]
+
+
+@functools.lru_cache(maxsize=4)
+def _stage_states(config: BabyAIConfig, seed: int) -> list[list[UnlockPickupStagesEnv]]:
+    seeds = [derive_seed(seed, "babyai/evaluation-episode", i) for i in range(config.eval_episodes)]
+    return stage_states(config.make_env(), seeds)
+
+
+def _clone(config: BabyAIConfig, seed: int, inputs: dict[str, Any], out: Path) -> None:
+    start = time.perf_counter()
+    seeds = [derive_seed(seed, "babyai/clone-episode", i) for i in range(config.clone_episodes)]
+    observations, actions = bot_data(config.make_env(), seeds)
+    settings = config.settings(registry.methods["finetune"].configure("finetune", {}), seed)
+    model = PPO_FAMILY.new(
+        "MlpPolicy", config.training_env(),
+        **{**settings, "seed": derive_seed(seed, "babyai/clone") % 2**32},
+    )  # fmt: skip
+    model.set_logger(Logger(None, []))
+    loss = behavioural_cloning(
+        model.policy, observations, actions, config.clone_epochs, derive_seed(seed, "babyai/bc")
+    )
+    model.save(out / "model.zip")
+    prior = discrete.sampled_actions(model, observations, derive_seed(seed, "babyai/prior"))
+    np.savez(out / "states.npz", observations=observations, actions=prior, expert_actions=actions)
+    parts = config.part_success(model, derive_seed(seed, "babyai/clone-evaluation"))
+    atomic_write_json(out / "summary.json", {
+        "parts": parts, "bot_steps": len(actions), "bc_loss": loss,
+        "wall_seconds": round(time.perf_counter() - start, 1),
+        "key": content_key(inputs), "key_inputs": inputs,
+    })  # fmt: skip
+
+
+def behavioural_cloning(
+    policy, observations: np.ndarray, actions: np.ndarray, epochs: int, seed: int
+) -> float:
+    """Fit an SB3 categorical policy to ``actions`` at ``observations`` by negative
+    log-likelihood (Adam, lr 1e-3, minibatches of :data:`BATCH`, reshuffled every epoch from
+    ``seed``); the last epoch's mean loss (nats)."""
+    obs, target = torch.as_tensor(observations), torch.as_tensor(actions)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    generator = torch.Generator().manual_seed(seed % 2**63)
+    mean = float("nan")
+    for _ in range(epochs):
+        order, losses = torch.randperm(len(obs), generator=generator), []
+        for i in range(0, len(obs), BATCH):
+            batch = order[i : i + BATCH]
+            loss = -policy.get_distribution(obs[batch]).log_prob(target[batch]).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+        mean = float(np.mean(losses))
+    return mean
+
+
+def check(config: BabyAIConfig, method: MethodConfig) -> None:
+    discrete.check(config, method, "babyai")
+
+
+def resolved(config: BabyAIConfig) -> dict[str, Any]:
+    """The layout (the rooms' door, the key's and the box's cells and colours), the stages and
+    the agent, recorded in each cell's ``config.json``."""
+    env = config.make_env()
+    env.reset(seed=0)
+    objects = {
+        obj.type: {"cell": [int(x), int(y)], "color": obj.color}
+        for x in range(env.width) for y in range(env.height)
+        if (obj := env.grid.get(x, y)) is not None and obj.type in ("door", "key", "box")
+    }  # fmt: skip
+    return {
+        "layout": objects, "mission": env.mission, "parts": config.describe_parts(),
+        "agent": discrete.resolved_agent(),
+    }  # fmt: skip
+
+
+def run_babyai(
+    config: BabyAIConfig, seed: int, method: MethodConfig, work_dir: Path | None = None
+):
+    check(config, method)
+    return discrete.run_discrete(config, seed, method, work_dir)

@@ -1,0 +1,364 @@
+"""What the discrete testbeds (``minigrid``, ``babyai``) share: a PPO fine-tuning cell whose task
+is measured in *parts* (rooms, stages), each probed on its own.
+
+A testbed's config subclasses :class:`DiscreteConfig` and says what its parts are
+(:attr:`~DiscreteConfig.parts`, and which are FAR), how π_pre is made (:meth:`pretrain`: a cached
+artefact directory), what fine-tuning trains on (:meth:`training_env`) and how each part's
+success is measured (:meth:`part_success`). :func:`run_discrete` does the rest, for every method
+the PPO family runs (FT, scratch, BC, EWC, L2, kickstarting, VPT's KL, last layers only):
+
+- π_pre is loaded from the artefact (``model.zip``), copied before anything modifies it, and
+  the method's regularisers capture it on the artefact's retained states (``states.npz``:
+  ``observations``, π_pre's sampled ``actions`` there, and ``expert_actions`` where an expert
+  labelled them);
+- every ``eval_every`` steps the run records (``metrics.csv``) each part's success
+  (``<prefix><k>``: ``room2``, ``stage1``), ``success`` (part 0's: the whole task from its
+  start), ``close`` and ``far`` (the means over CLOSE and FAR parts) and, on ``probe_states``
+  of the retained states, ``prior_loglik`` (mean log π_θ of π_pre's actions), ``expert_loglik``
+  (of the expert's, where known) and ``kl_prior`` (KL(π_pre ‖ π_θ));
+- with a run directory, it logs through SB3's logger, reports progress and checkpoints at every
+  evaluation point, and a rerun resumes from the newest whole checkpoint; the chunk between two
+  evaluation points starts from episodes seeded ``(seed, chunk)``, so a resumed run equals an
+  uninterrupted one.
+
+PPO's settings (:data:`PPO_SETTINGS`) are the MiniGrid ones of ``rl-starter-files`` (torch-ac):
+Adam lr 1e-3, 4 epochs of minibatches of 256, γ 0.99, λ 0.95, clip 0.2, entropy 0.01, value
+coefficient 0.5, gradient norm 0.5, rollouts of ``n_steps`` per env over ``n_envs`` envs (their
+16 × 128 frames; ours 8 × 128 by default).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import torch
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.vec_env import VecEnv
+
+from forgetting_bench.agents.families import PPO_FAMILY
+from forgetting_bench.agents.sb3_logging import make_logger
+from forgetting_bench.config import require
+from forgetting_bench.methods import MethodConfig
+from forgetting_bench.metrics.forgetting import forgetting
+from forgetting_bench.metrics.probes import kl_from_prior
+from forgetting_bench.provenance import code_fingerprint, package_versions
+from forgetting_bench.regularisers.base import PretrainData
+from forgetting_bench.regularisers.functional import sb3_dist_params
+from forgetting_bench.runs.checkpoints import Checkpoints
+from forgetting_bench.runs.result import RunResult
+from forgetting_bench.runs.resume import Record, resume
+from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
+from forgetting_bench.seeding import derive_seed
+from forgetting_bench.storage import cache_dir, cached_build, content_key
+
+PPO_SETTINGS = dict(
+    learning_rate=1e-3, batch_size=256, n_epochs=4, gamma=0.99, gae_lambda=0.95,
+    clip_range=0.2, ent_coef=0.01, vf_coef=0.5, max_grad_norm=0.5,
+)  # fmt: skip
+"""PPO's hyperparameters here (module docstring), over the family's."""
+
+CODE = ("agents", "regularisers/base.py", "regularisers/functional.py", "seeding.py",
+        "testbeds/discrete.py")  # fmt: skip
+"""The package code every discrete artefact depends on (with the testbed's own modules)."""
+
+PACKAGES = ("gymnasium", "minigrid", "numpy", "stable-baselines3", "torch")
+"""The distributions whose versions shape an artefact's numbers (in its key)."""
+
+ARTEFACT_FILES = ("model.zip", "states.npz", "summary.json")
+"""What a pre-trained artefact holds; ``summary.json`` has ``parts``: π_pre's success per part."""
+
+
+@dataclass(frozen=True)
+class DiscreteConfig(ABC):
+    """The settings every discrete cell has; a testbed's config adds its own (all with
+    defaults, so a matrix sets any of them)."""
+
+    width: int = 64
+    """Width of the policy's and the value function's MLP."""
+    depth: int = 2
+    """Hidden layers of each MLP."""
+    n_envs: int = 8
+    """Environments PPO collects a rollout from."""
+    n_steps: int = 128
+    """Steps per environment per rollout."""
+    steps: int = 307_200
+    """Fine-tuning environment steps (all environments together)."""
+    eval_every: int = 20_480
+    """Steps between evaluation points: a multiple of a rollout (n_envs × n_steps)."""
+    eval_episodes: int = 20
+    """Episodes per part per evaluation."""
+    probe_states: int = 512
+    """Retained states the probes (log-likelihoods, KL) run on."""
+    threads: int = 1
+    """Torch threads of the run (part of the computation: fixed by the cell)."""
+
+    testbed: ClassVar[str] = "discrete"
+    """The testbed's name: its seeds' purposes start with it (``minigrid/evaluation``)."""
+    prefix: ClassVar[str] = "part"
+    """The metrics' name of a part (``room``: ``room0``, ``room1``, ...)."""
+
+    def __post_init__(self) -> None:
+        for name in ("width", "depth", "n_envs", "n_steps", "steps", "eval_every",
+                     "eval_episodes", "probe_states", "threads"):  # fmt: skip
+            value = getattr(self, name)
+            require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
+        rollout = self.n_envs * self.n_steps
+        require(
+            self.eval_every % rollout == 0,
+            f"invalid eval_every={self.eval_every}; valid: a multiple of n_envs × n_steps = "
+            f"{rollout} (a rollout must end where an evaluation begins)",
+        )
+        require(
+            self.steps % self.eval_every == 0,
+            f"invalid steps={self.steps}; valid: a multiple of eval_every={self.eval_every}",
+        )
+
+    @property
+    @abstractmethod
+    def parts(self) -> tuple[str, ...]:
+        """What each part is, in order (part 0 is where fine-tuning's episodes start)."""
+
+    @property
+    @abstractmethod
+    def far(self) -> tuple[int, ...]:
+        """The FAR parts: those π_pre knows and fine-tuning reaches late."""
+
+    @abstractmethod
+    def pretrain(self, seed: int) -> Path:
+        """The cached artefact of π_pre (:data:`ARTEFACT_FILES`), built if not whole."""
+
+    @abstractmethod
+    def training_env(self) -> VecEnv:
+        """The vectorised env fine-tuning trains on (episodes starting where the task does)."""
+
+    @abstractmethod
+    def part_success(self, model: Any, seed: int) -> list[float]:
+        """Each part's success under the stochastic policy of ``model``, on episodes drawn from
+        ``seed`` (the same for every call with one seed)."""
+
+    def settings(self, method: MethodConfig, seed: int) -> dict[str, Any]:
+        """The agent's keyword arguments (:data:`PPO_SETTINGS`, the rollout, the network)."""
+        return PPO_FAMILY.settings(
+            method, seed=seed, n_steps=self.n_steps, **PPO_SETTINGS,
+            policy_kwargs=dict(net_arch=[self.width] * self.depth),
+        )  # fmt: skip
+
+    def describe_parts(self) -> dict[str, Any]:
+        """The parts as a cell's ``config.json`` records them (``resolved.parts``), which is
+        what the report reads."""
+        return {"prefix": self.prefix, "names": list(self.parts), "far": list(self.far)}
+
+
+def cached_artefact(
+    config: DiscreteConfig,
+    seed: int,
+    fields: tuple[str, ...],
+    code: tuple[str, ...],
+    build: Callable[[dict[str, Any], Path], None],
+) -> Path:
+    """The artefact of π_pre for ``config`` and ``seed`` in the cache (:func:`cache_dir`),
+    ``build(key_inputs, staging)`` writing :data:`ARTEFACT_FILES` if it is not whole. Its key
+    hashes the config's ``fields``, the seed, :data:`PPO_SETTINGS`, the fingerprint of
+    :data:`CODE` and the testbed's ``code``, and the versions of :data:`PACKAGES`."""
+    inputs = {
+        "config": {name: getattr(config, name) for name in fields},
+        "seed": seed, "ppo": PPO_SETTINGS,
+        "code": code_fingerprint(*CODE, *code), "packages": package_versions(*PACKAGES),
+    }  # fmt: skip
+    key = f"{config.testbed}-{content_key(inputs)}"
+    return cached_build(
+        cache_dir(), key, ARTEFACT_FILES, lambda out: build(inputs, out), "pre-trained agent"
+    )
+
+
+def vector_env(make: Callable[[], gym.Env], n_envs: int) -> VecEnv:
+    """``n_envs`` copies of ``make()``, each in SB3's ``Monitor``."""
+    return make_vec_env(make, n_envs=n_envs)
+
+
+def success_rate(model: Any, episodes: Iterable[tuple[gym.Env, np.ndarray]]) -> float:
+    """The fraction of ``episodes`` (an env just reset or restored, and its observation; each
+    taken from the iterable once the one before has been played) that the stochastic policy of
+    ``model`` plays to ``info["success"]``."""
+    solved = played = 0
+    for env, obs in episodes:
+        done, info = False, {}
+        while not done:
+            action = int(model.predict(obs, deterministic=False)[0])
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        solved += bool(info.get("success"))
+        played += 1
+    return solved / played
+
+
+def sampled_actions(model: Any, observations: np.ndarray, seed: int) -> np.ndarray:
+    """π's sampled action at each of ``observations`` (its stochastic policy), drawn from
+    ``seed``."""
+    with torch.no_grad():
+        logits = model.policy.get_distribution(torch.as_tensor(observations)).distribution.logits
+        probabilities = torch.softmax(logits, dim=-1).numpy().astype(np.float64)
+    rng = np.random.default_rng(seed)
+    cumulative = probabilities.cumsum(axis=1)
+    draws = rng.random((len(observations), 1)) * cumulative[:, -1:]
+    return (draws > cumulative).sum(axis=1).astype(np.int64)
+
+
+def check(config: DiscreteConfig, method: MethodConfig, testbed: str) -> None:
+    """Refuse, when the matrix is read, a method a discrete cell cannot run."""
+    require(
+        not method.from_play,
+        f"method {method.name!r} learns from play data, which testbed {testbed!r} has none of",
+    )
+    PPO_FAMILY.check("ppo", method)
+    require(
+        method.train_last is None or method.train_last <= config.depth + 1,
+        f"invalid train_last={method.train_last} for method {method.name!r}; valid: 1 .. "
+        f"{config.depth + 1} (the policy's layers: depth={config.depth}, and its output layer)",
+    )
+
+
+def resolved_agent() -> dict[str, Any]:
+    """The agent's algorithm and hyperparameters, for a cell's ``config.json``."""
+    return {
+        "algorithm": PPO_FAMILY.algorithm.__name__,
+        "hyperparameters": {**PPO_FAMILY.hyperparameters, **PPO_SETTINGS},
+    }
+
+
+def run_discrete(
+    config: DiscreteConfig, seed: int, method: MethodConfig, work_dir: Path | None = None
+) -> RunResult:
+    """Fine-tune π_pre (or, for ``scratch``, a fresh agent) with ``method``, evaluating every
+    part along the way (module docstring); ``config.threads`` torch threads (the caller's
+    count is restored on return)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _run(config, seed, method, work_dir)
+    finally:
+        torch.set_num_threads(threads)
+
+
+class FineTuning:
+    """One run's agent: π_pre and its retained states from the artefact, the method's agent."""
+
+    def __init__(self, config: DiscreteConfig, seed: int, method: MethodConfig) -> None:
+        self.config, self.seed, self.method = config, seed, method
+        artefact = config.pretrain(seed)
+        states = np.load(artefact / "states.npz")
+        summary = json.loads((artefact / "summary.json").read_text(encoding="utf-8"))
+        self.pretrained_parts: list[float] = summary["parts"]
+        observations = torch.as_tensor(states["observations"])
+        experts = states.get("expert_actions")
+        self.data = PretrainData(
+            observations, torch.as_tensor(experts) if experts is not None else None
+        )
+        self.settings = config.settings(method, seed)
+        self.env = config.training_env()
+        self.pretrained = PPO_FAMILY.load(artefact / "model.zip", self.env, **self.settings)
+        self.prior = copy.deepcopy(self.pretrained.policy)  # π_pre, before anything changes it
+        rng = np.random.default_rng(derive_seed(seed, f"{config.testbed}/probe-states"))
+        n = min(config.probe_states, len(observations))
+        keep = np.sort(rng.choice(len(observations), n, replace=False))
+        self.probe_observations = observations[keep]
+        self.probe_actions = {"prior_loglik": torch.as_tensor(states["actions"][keep])}
+        if experts is not None:
+            self.probe_actions["expert_loglik"] = torch.as_tensor(experts[keep])
+
+    def start(self) -> None:
+        model = self.pretrained
+        if self.method.from_scratch:
+            model = PPO_FAMILY.new(type(model.policy), self.env, **self.settings)
+        self.model = PPO_FAMILY.start(model, self.method, self.data, None, ())
+
+    def resume(self, directory: Path) -> None:
+        self.model = PPO_FAMILY.resume(directory, self.env, self.method)
+
+    def evaluate(self, step: int) -> dict[str, Any]:
+        config, model = self.config, self.model
+        parts = config.part_success(model, derive_seed(self.seed, f"{config.testbed}/evaluation"))
+        close = [s for k, s in enumerate(parts) if k not in config.far]
+        row = {"step": step, **{f"{config.prefix}{k}": s for k, s in enumerate(parts)}}
+        row |= {"success": parts[0], "close": float(np.mean(close)) if close else np.nan,
+                "far": float(np.mean([parts[k] for k in config.far]))}  # fmt: skip
+        obs = self.probe_observations
+        for name, actions in self.probe_actions.items():
+            row[name] = float(PPO_FAMILY.log_likelihood(model.policy, obs, actions).mean())
+        row["kl_prior"] = kl_from_prior(
+            PPO_FAMILY.policy_network(self.prior), PPO_FAMILY.policy_network(model.policy), obs,
+            sb3_dist_params,
+        )  # fmt: skip
+        return row
+
+
+def _run(
+    config: DiscreteConfig, seed: int, method: MethodConfig, work_dir: Path | None
+) -> RunResult:
+    torch.manual_seed(seed)
+    run = FineTuning(config, seed, method)
+    resumed = resume(run.resume, work_dir, config.eval_every) if work_dir is not None else None
+    if resumed is None:
+        run.start()
+        record, first = Record(), 0
+        if work_dir is not None:
+            shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
+    else:
+        record, first = resumed
+    model = run.model
+    model.set_logger(make_logger(work_dir / SB3_LOG) if work_dir is not None else Logger(None, []))
+    for step in range(first, config.steps + 1, config.eval_every):
+        if step > 0:
+            index = step // config.eval_every
+            chunk = derive_seed(seed, f"{config.testbed}/training-episode", index)
+            PPO_FAMILY.learn(model, config.eval_every, chunk, first=step == config.eval_every)
+        row = run.evaluate(step)
+        record.add(row, None)
+        if work_dir is None:
+            continue
+        for key, value in row.items():
+            if key != "step":
+                model.logger.record(f"eval/{key}", value)
+        model.logger.dump(step)
+        write_progress(work_dir, step=step, steps=config.steps, success=row["success"],
+                       pretrained=row["far"])  # fmt: skip
+        if step < config.steps:
+            with Checkpoints(work_dir / CHECKPOINTS).write(step) as directory:
+                PPO_FAMILY.save(model, directory)
+                record.save(directory)
+    metrics = pd.DataFrame(record.rows)
+    return RunResult(
+        metrics=metrics,
+        summary=_summary(metrics, config, run.pretrained_parts),
+        arrays={"probe_observations": run.probe_observations.numpy()},
+    )
+
+
+def _summary(metrics: pd.DataFrame, config: DiscreteConfig, pretrained: list[float]) -> dict:
+    """Final and mean success of the whole task, CLOSE and FAR; per part its success after
+    pre-training (the artefact's evaluation) and mean, and for FAR parts (and FAR's mean) the
+    forgetting measures (:func:`~forgetting_bench.metrics.forgetting.forgetting`)."""
+    summary = {}
+    for column in ("success", "close", "far"):
+        summary[f"{column}_final"] = float(metrics[column].iloc[-1])
+        summary[f"{column}_mean"] = float(metrics[column].mean())
+    for k in range(len(config.parts)):
+        column = f"{config.prefix}{k}"
+        summary[f"{column}_pretrained"] = pretrained[k]
+        summary[f"{column}_mean"] = float(metrics[column].mean())
+        if k in config.far:
+            drop = forgetting(metrics["step"], metrics[column]).as_dict()
+            summary |= {f"{column}_{key}": value for key, value in drop.items()}
+    drop = forgetting(metrics["step"], metrics["far"]).as_dict()
+    return summary | {f"far_{key}": value for key, value in drop.items()}

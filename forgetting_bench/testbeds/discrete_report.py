@@ -1,0 +1,183 @@
+"""The report section of a discrete testbed (:mod:`~forgetting_bench.testbeds.discrete`): per-part
+success curves, forward transfer against scratch and the forgetting of the FAR parts, with 90%
+bootstrap CIs over seeds.
+
+A *setting* is a set of cells that share every parameter (the testbed's ``param.*``) and differ
+in method and seed; its ``scratch`` reference is the scratch cells that differ from it only in
+the testbed's ``scratch_ignores``. Forward transfer (CW; FPC App. D) of a curve is
+``(AUC − AUC_b) / (1 − AUC_b)`` per seed, AUC_b the mean over the reference's seeds. The parts
+(their names, which are FAR) are the testbed config's, made from a cell's parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from forgetting_bench.metrics.bootstrap import bootstrap_ci
+from forgetting_bench.metrics.transfer import auc, forward_transfer
+from forgetting_bench.report.figures import plot_method_curves
+from forgetting_bench.report.page import figure_block, table_block
+from forgetting_bench.report.results import Results, param_columns
+from forgetting_bench.report.tables import interval_table
+from forgetting_bench.testbeds.discrete import DiscreteConfig
+
+
+@dataclass(frozen=True)
+class Section:
+    """The section of testbed ``testbed`` (its cells' config class ``config``)."""
+
+    testbed: str
+    config: type[DiscreteConfig]
+    heading: str
+    intro: str
+    """What the setting is, in a sentence or two (before the common explanation)."""
+    scratch_ignores: frozenset[str]
+    part: str = "part"
+    """What a part is called (``room``, ``stage``)."""
+
+    def __call__(self, results: Results, out: Path) -> list[str]:
+        """The section's Markdown (empty without cells of the testbed)."""
+        runs = results.of(self.testbed)
+        if not len(runs):
+            return []
+        lines = [
+            self.heading, "",
+            f"{self.intro} Each {self.part}'s success is that of episodes started in it ("
+            f"{self.part} 0's is the whole task); mean over seeds with 90% bootstrap CIs. "
+            "Forward transfer is against the setting's `scratch` cells: (AUC − AUC_scratch) / "
+            "(1 − AUC_scratch); — is no reference, or a reference already at 1.",
+            "",
+        ]  # fmt: skip
+        for index, (name, setting) in enumerate(_settings(runs)):
+            lines += self._setting(results, name, setting, runs, out, f"_{index}" if index else "")
+        return lines
+
+    def _setting(
+        self, results: Results, name: str, setting: pd.DataFrame, runs: pd.DataFrame,
+        out: Path, suffix: str,
+    ) -> list[str]:  # fmt: skip
+        first = results.configs[setting["run_id"].iloc[0]]["params"]
+        config = self.config(**first)
+        parts = [f"{config.prefix}{k}" for k in range(len(config.parts))]
+        labels = {"close": "CLOSE", "far": "FAR"}
+        labels |= {
+            column: f"{self.part} {k}: {title}" if title != f"{self.part} {k}" else title
+            for k, (column, title) in enumerate(zip(parts, config.parts, strict=True))
+        }
+        labels |= {parts[k]: labels[parts[k]] + " (FAR)" for k in config.far}
+        reference = _reference(setting, runs, self.scratch_ignores)
+        labels["success"] = f"whole task ({labels[parts[0]]})"
+        # Part 0's curve is the whole task's: one column.
+        transfer = _transfer(results, setting, reference, ["success", "close", "far", *parts[1:]])
+        title = self.testbed + (f": {name}" if name else "")
+        lines = [f"### {title}", "", "Forward transfer:", ""]
+        lines += table_block(
+            interval_table(transfer, "method", "curve", labels), out,
+            f"{self.testbed}_transfer{suffix}",
+        )  # fmt: skip
+        lines += [
+            f"Forgetting of each FAR {self.part} (its success at the first evaluation point, its "
+            "mean over fine-tuning, its largest drop below the first point):",
+            "",
+        ]
+        forgetting = _forgetting(setting, [parts[k] for k in config.far], labels)
+        lines += table_block(
+            interval_table(forgetting, "measure", "method"), out,
+            f"{self.testbed}_forgetting{suffix}",
+        )  # fmt: skip
+        panels = {labels[c]: _curves(results, setting, c) for c in parts}
+        lines += figure_block(
+            plot_method_curves(panels, f"{title}: success per {self.part}"),
+            out, f"{self.testbed}_{self.part}s{suffix}.png", f"success per {self.part}",
+        )  # fmt: skip
+        kl = {"KL(π_pre ‖ π_θ) on retained states": _curves(results, setting, "kl_prior")}
+        lines += figure_block(
+            plot_method_curves(kl, f"{title}: distance from π_pre", "nats", None),
+            out, f"{self.testbed}_kl{suffix}.png", "KL to the pre-trained policy",
+        )  # fmt: skip
+        return lines
+
+
+def _settings(runs: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
+    """The settings, named by the parameters that differ between them (empty for one)."""
+    params = param_columns(runs)
+    varying = [c for c in params if runs[c].astype(str).nunique() > 1]
+    if not varying:
+        return [("", runs)]
+    groups = runs.groupby([runs[c].astype(str) for c in varying], sort=True)
+    return [
+        (", ".join(f"{c[len('param.') :]}={v}" for c, v in zip(varying, key, strict=True)), g)
+        for key, g in groups
+    ]
+
+
+def _reference(setting: pd.DataFrame, runs: pd.DataFrame, ignores: frozenset[str]) -> pd.DataFrame:
+    """The scratch cells of ``runs`` equal to ``setting`` in every parameter a scratch run's
+    success depends on (all but ``ignores``)."""
+    scratch = runs[runs["method"] == "scratch"]
+    first = setting.iloc[0]
+    for column in param_columns(runs):
+        if column[len("param.") :] not in ignores:
+            scratch = scratch[scratch[column].astype(str) == str(first[column])]
+    return scratch
+
+
+def _interval(values: np.ndarray) -> dict[str, float]:
+    if len(values) == 0 or not np.isfinite(values).all():
+        return dict.fromkeys(("mean", "low", "high"), np.nan)
+    iv = bootstrap_ci(values)
+    return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+
+
+def _auc(results: Results, run_id: str, curve: str) -> float:
+    metrics = results.metrics(run_id)
+    return float(auc(metrics["step"], metrics[curve]))
+
+
+def _transfer(
+    results: Results, setting: pd.DataFrame, reference: pd.DataFrame, curves: list[str]
+) -> pd.DataFrame:
+    """Tidy ``method, curve, mean, low, high`` of forward transfer per curve."""
+    rows = []
+    for method, cells in setting.groupby("method", sort=False):
+        for curve in curves:
+            baseline = (
+                float(np.mean([_auc(results, r, curve) for r in reference["run_id"]]))
+                if len(reference)
+                else np.nan
+            )
+            values = np.array([_auc(results, r, curve) for r in cells["run_id"]])
+            ft = forward_transfer(values, baseline)
+            rows.append({"method": method, "curve": curve, **_interval(ft)})
+    return pd.DataFrame(rows)
+
+
+def _forgetting(setting: pd.DataFrame, far: list[str], labels: dict[str, str]) -> pd.DataFrame:
+    """Tidy ``method, measure, mean, low, high``: each FAR part's (and their mean's) success at
+    the first evaluation point, mean and largest drop (summary values)."""
+    rows = []
+    measures = {"reference": "first point", "mean": "mean", "max_drop": "max drop"}
+    for method, cells in setting.groupby("method", sort=False):
+        for name in [*far, "far"]:
+            for key, what in measures.items():
+                values = cells[f"summary.{name}_{key}"].to_numpy(float)
+                measure = f"{labels[name]}: {what}"
+                rows.append({"method": method, "measure": measure, **_interval(values)})
+    return pd.DataFrame(rows)
+
+
+def _curves(results: Results, setting: pd.DataFrame, metric: str) -> pd.DataFrame:
+    """Tidy ``method, step, mean, low, high`` of ``metric`` over seeds, per method."""
+    rows = []
+    for method, cells in setting.groupby("method", sort=False):
+        tables = [results.metrics(r) for r in cells["run_id"]]
+        steps = tables[0]["step"].to_numpy()
+        stacked = np.stack([t[metric].to_numpy(float) for t in tables if len(t) == len(steps)])
+        iv = bootstrap_ci(stacked)
+        rows.append(pd.DataFrame({"method": method, "step": steps, "mean": iv.estimate,
+                                  "low": iv.low, "high": iv.high}))  # fmt: skip
+    return pd.concat(rows, ignore_index=True)

@@ -1,0 +1,130 @@
+"""The BabyAI imperfect-cloning testbed: its env and the bot on real MiniGrid/BabyAI, the clone,
+and its cells end to end at tiny budgets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from forgetting_bench import registry
+from forgetting_bench.agents.families import PPO_FAMILY
+from forgetting_bench.errors import ConfigError
+from forgetting_bench.methods import MethodConfig
+from forgetting_bench.testbeds import UNLOCK_PICKUP_ID
+from forgetting_bench.testbeds.babyai.bot import bot_data, bot_episode, stage_states
+from forgetting_bench.testbeds.babyai.env import UnlockPickupStagesEnv
+from forgetting_bench.testbeds.babyai.run import BabyAIConfig, run_babyai
+
+TINY = dict(
+    n_envs=2, n_steps=128, clone_episodes=2, clone_epochs=5, steps=512, eval_every=256,
+    eval_episodes=2, probe_states=20, width=16, depth=1,
+)  # fmt: skip
+
+
+def method(name: str, **params: object) -> MethodConfig:
+    if name == "bc":
+        params.setdefault("memory_size", 50)
+    return registry.methods[name].configure(name, params)
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path_factory.getbasetemp() / "ba"))
+
+
+def _layout(env: UnlockPickupStagesEnv) -> list:
+    return [
+        (x, y, obj.type, obj.color)
+        for x in range(env.width) for y in range(env.height)
+        if (obj := env.grid.get(x, y)) is not None and obj.type != "wall"
+    ]  # fmt: skip
+
+
+def test_the_env_has_a_gym_id_passes_the_checker_and_keeps_one_layout() -> None:
+    env = gym.make(UNLOCK_PICKUP_ID)
+    check_env(env.unwrapped)
+    base = env.unwrapped
+    env.reset(seed=0)
+    layout, starts = _layout(base), set()
+    for seed in range(20):
+        obs, info = env.reset(seed=seed)
+        assert _layout(base) == layout and info == {"stage": 0}
+        assert base.agent_pos[0] < base.room_size - 1  # the first room
+        starts.add((tuple(base.agent_pos), base.agent_dir))
+        assert obs.shape == base.observation_space.shape and obs.min() >= 0 and obs.max() <= 1
+    assert len(starts) > 10
+    other = UnlockPickupStagesEnv(layout_seed=1)
+    other.reset(seed=0)
+    assert _layout(other) != layout
+
+
+def test_the_bot_solves_every_stage_in_order_and_its_saved_states_restore() -> None:
+    env = UnlockPickupStagesEnv()
+    for seed in range(10):
+        episode = bot_episode(env, seed)
+        assert episode.success and sorted(episode.starts) == [0, 1, 2]
+        assert len(episode.actions) < 40
+    carrying = episode.starts[1].carrying
+    assert carrying is not None and carrying.type == "key"
+    assert episode.starts[2].door.is_open and not episode.starts[1].door.is_open
+    # A restored state goes on from where it was, with a fresh time limit, and is reusable.
+    saved = episode.starts[2]
+    first, obs = UnlockPickupStagesEnv.restore(saved)
+    assert first.step_count == 0 and tuple(first.agent_pos) == tuple(saved.agent_pos)
+    np.testing.assert_array_equal(obs, saved.encode())
+    first.step(2)
+    second, _ = UnlockPickupStagesEnv.restore(saved)
+    assert tuple(second.agent_pos) == tuple(saved.agent_pos)
+    states = stage_states(env, [0, 1, 2])
+    assert [len(s) for s in states] == [3, 3, 3]
+
+
+def test_the_clone_is_cached_with_the_bot_s_states_and_its_stage_success() -> None:
+    config = BabyAIConfig(**TINY)
+    artefact = config.pretrain(0)
+    states = np.load(artefact / "states.npz")
+    n = len(states["observations"])
+    assert states["expert_actions"].shape == states["actions"].shape == (n,)
+    assert 20 < n < 80  # two bot episodes of about 21 steps
+    summary = json.loads((artefact / "summary.json").read_text())
+    assert len(summary["parts"]) == 3 and all(0 <= s <= 1 for s in summary["parts"])
+    assert summary["bot_steps"] == n and summary["bc_loss"] > 0
+    assert config.pretrain(0) == artefact  # cached: built once
+
+
+def test_more_cloning_makes_a_better_clone() -> None:
+    """The cloning budget is what leaves the clone imperfect: BC on more of the bot's episodes
+    imitates it better on held-out ones (log-likelihood of the bot's actions)."""
+    clone = {**TINY, "width": 64, "depth": 2, "clone_epochs": 100}
+    obs, actions = map(torch.as_tensor, bot_data(UnlockPickupStagesEnv(), list(range(100, 105))))
+    logliks = []
+    for episodes in (1, 10):
+        config = BabyAIConfig(**{**clone, "clone_episodes": episodes})
+        model = PPO_FAMILY.load(config.pretrain(0) / "model.zip", None)
+        logliks.append(PPO_FAMILY.log_likelihood(model.policy, obs, actions).mean())
+    assert logliks[1] > logliks[0] + 0.5, logliks
+
+
+def test_a_run_probes_every_stage_and_resumes_to_the_same_numbers(tmp_path: Path) -> None:
+    config = BabyAIConfig(**TINY)
+    for name in ("bc", "kl"):
+        work_dir = tmp_path / name
+        reference = run_babyai(config, 0, method(name), work_dir=work_dir)
+        resumed = run_babyai(config, 0, method(name), work_dir=work_dir)  # from step 256
+        pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
+    metrics = reference.metrics
+    assert list(metrics["step"]) == [0, 256, 512]
+    assert {"stage0", "stage1", "stage2", "expert_loglik", "prior_loglik"} <= set(metrics)
+    np.testing.assert_allclose(metrics["far"], metrics[["stage1", "stage2"]].mean(axis=1))
+    assert (metrics["close"] == metrics["stage0"]).all()
+    with pytest.raises(ConfigError, match=r"method 'em' keeps .* needs an off-policy agent"):
+        run_babyai(config, 0, registry.methods["em"].configure("em", {}))
+    with pytest.raises(ConfigError, match=r"invalid clone_episodes=0; valid: >= 1"):
+        BabyAIConfig(clone_episodes=0)

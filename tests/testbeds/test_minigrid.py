@@ -1,0 +1,137 @@
+"""The MiniGrid state-coverage testbed: its env on real MiniGrid, and its cells end to end at
+tiny budgets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.distributions import CategoricalDistribution
+
+from forgetting_bench import registry
+from forgetting_bench.agents.families import PPO_FAMILY
+from forgetting_bench.errors import ConfigError
+from forgetting_bench.methods import MethodConfig
+from forgetting_bench.testbeds import MULTIROOM_ID
+from forgetting_bench.testbeds.minigrid.env import MultiRoomCoverageEnv
+from forgetting_bench.testbeds.minigrid.run import MiniGridConfig, pretrain, run_minigrid
+
+TINY = dict(
+    n_envs=2, n_steps=128, pretrain_steps=256, steps=512, eval_every=256, eval_episodes=2,
+    retained_states=100, probe_states=20, width=16, depth=1,
+)  # fmt: skip
+
+
+def method(name: str, **params: object) -> MethodConfig:
+    if name == "bc":
+        params.setdefault("memory_size", 50)
+    return registry.methods[name].configure(name, params)
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path_factory.getbasetemp() / "mg"))
+
+
+def test_the_env_has_a_gym_id_passes_the_checker_and_keeps_one_layout() -> None:
+    env = gym.make(MULTIROOM_ID, start_rooms=(0, 1, 2, 3))
+    check_env(env.unwrapped)
+    base = env.unwrapped
+    layout = [(tuple(r.top), tuple(r.size)) for r in base.rooms]
+    starts = set()
+    for seed in range(40):
+        obs, info = env.reset(seed=seed)
+        k = info["start_room"]
+        starts.add(k)
+        assert [(tuple(r.top), tuple(r.size)) for r in base.rooms] == layout
+        assert base.room_of(*base.agent_pos) == k
+        # The doors into rooms 1 .. k are open (as if the agent had walked in), the rest shut.
+        assert [d.is_open for d in base.doors] == [j <= k for j in range(1, 4)]
+        assert obs.shape == base.observation_space.shape and obs.dtype == np.float32
+    assert starts == {0, 1, 2, 3}
+    other = MultiRoomCoverageEnv(layout_seed=1)
+    assert [(tuple(r.top), tuple(r.size)) for r in other.rooms] != layout
+
+
+def test_the_pose_observation_is_the_cell_the_direction_and_the_doors() -> None:
+    env = MultiRoomCoverageEnv(start_rooms=(2,))
+    obs, _ = env.reset(seed=3)
+    cells = env.width * env.height
+    x, y = env.agent_pos
+    assert obs[:cells].sum() == 1 and obs[:cells].argmax() == y * env.width + x
+    assert obs[cells : cells + 4].argmax() == env.agent_dir
+    assert obs[cells + 4 :].tolist() == [1.0, 1.0, 0.0]
+    view = MultiRoomCoverageEnv(observation="view")
+    obs, _ = view.reset(seed=3)
+    assert obs.shape == (7 * 7 * 3 + 4,) and obs.min() >= 0 and obs.max() <= 1
+
+
+def test_stepping_onto_the_goal_is_a_success_with_minigrid_s_reward() -> None:
+    env = MultiRoomCoverageEnv(start_rooms=(3,))
+    env.reset(seed=0)
+    gx, gy = env.goal_pos
+    # Face the goal from a free neighbour inside the last room.
+    for direction, (dx, dy) in enumerate([(1, 0), (0, 1), (-1, 0), (0, -1)]):
+        cell = (gx - dx, gy - dy)
+        if env.room_of(*cell) == 3 and env.grid.get(*cell) is None:
+            env.agent_pos, env.agent_dir = cell, direction
+            break
+    _, reward, terminated, truncated, info = env.step(2)  # forward
+    assert terminated and not truncated and info["success"]
+    assert reward == pytest.approx(1 - 0.9 * 1 / env.max_steps)
+
+
+def test_bad_env_arguments_and_configs_are_refused_in_one_line() -> None:
+    with pytest.raises(ValueError, match=r"invalid start_rooms=\(4,\); valid: rooms in 0 \.\. 3"):
+        MultiRoomCoverageEnv(start_rooms=(4,))
+    with pytest.raises(ConfigError, match=r"invalid far_rooms=4; valid: 1 \.\. 3"):
+        MiniGridConfig(far_rooms=4)
+    with pytest.raises(ConfigError, match="invalid eval_every=1000; valid: a multiple of"):
+        MiniGridConfig(eval_every=1000)
+    config = MiniGridConfig(**TINY)
+    with pytest.raises(ConfigError, match=r"method 'em' keeps .* needs an off-policy agent"):
+        run_minigrid(config, 0, registry.methods["em"].configure("em", {}))
+    with pytest.raises(ConfigError, match="invalid train_last=3 for method 'finetune-last'"):
+        run_minigrid(config, 0, method("finetune-last", train_last=3))
+
+
+def test_ppo_s_categorical_log_likelihood_is_sb3_s() -> None:
+    config = MiniGridConfig(**TINY)
+    model = PPO_FAMILY.load(pretrain(config, 0) / "model.zip", None)
+    obs = torch.as_tensor(np.load(pretrain(config, 0) / "states.npz")["observations"][:30])
+    actions = torch.arange(30) % 4
+    dist = model.policy.get_distribution(obs)
+    assert isinstance(dist, CategoricalDistribution)
+    np.testing.assert_allclose(
+        PPO_FAMILY.log_likelihood(model.policy, obs, actions),
+        dist.log_prob(actions).detach().numpy(), rtol=1e-6,
+    )  # fmt: skip
+
+
+def test_a_run_probes_every_room_and_resumes_to_the_same_numbers(tmp_path: Path) -> None:
+    """Each method that applies (BC, EWC, kickstarting) continued from its last checkpoint
+    ends with the uninterrupted run's metrics; fine-tuning starts at π_pre (KL 0) and scratch
+    does not; every method shares one pre-trained artefact."""
+    config = MiniGridConfig(**TINY)
+    for name in ("bc", "ewc", "kl"):
+        work_dir = tmp_path / name
+        reference = run_minigrid(config, 0, method(name), work_dir=work_dir)
+        assert sorted(int(p.name) for p in (work_dir / "checkpoints").iterdir()) == [0, 256]
+        resumed = run_minigrid(config, 0, method(name), work_dir=work_dir)  # from 256
+        pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
+    metrics = reference.metrics
+    assert list(metrics["step"]) == [0, 256, 512]
+    assert {"room0", "room1", "room2", "room3", "close", "far", "kl_prior"} <= set(metrics)
+    assert (metrics["success"] == metrics["room0"]).all()
+    np.testing.assert_allclose(metrics["far"], metrics[["room2", "room3"]].mean(axis=1))
+    assert {"room3_pretrained", "room3_max_drop", "far_max_drop"} <= set(reference.summary)
+    finetune = run_minigrid(config, 0, method("finetune")).metrics
+    scratch = run_minigrid(config, 0, method("scratch")).metrics
+    assert finetune["kl_prior"].iloc[0] == 0 and scratch["kl_prior"].iloc[0] > 0
+    cache = Path(pretrain(config, 0)).parent
+    assert len([p for p in cache.iterdir() if p.name.startswith("minigrid-")]) == 1
