@@ -36,6 +36,7 @@ from forgetting_bench.errors import ConfigError
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.probes import expert_log_likelihood
 from forgetting_bench.regularisers.base import PretrainData
+from forgetting_bench.regularisers.bcel import BCExpertLogLikelihood
 from forgetting_bench.regularisers.functional import (
     CategoricalParams,
     SB3PolicyPath,
@@ -242,6 +243,14 @@ class PPOFamily(AgentFamily):
     @property
     def off_policy(self) -> bool:
         return False
+
+    def check(self, name: str, method: MethodConfig) -> None:
+        super().check(name, method)
+        if any(isinstance(reg, BCExpertLogLikelihood) for reg in method.regularisers()):
+            raise ConfigError(
+                f"method {method.name!r} clones the expert's actions under a tanh-squashed "
+                f"Gaussian (SAC's); {name!r}'s policy is not one: use bc or kl"
+            )
 
     def _learn(self, agent: RegularisedAlgorithm, steps: int, first: bool) -> None:
         # SB3 writes a rollout's training values with the next rollout's step, so the last

@@ -19,7 +19,7 @@ from forgetting_bench.errors import ConfigError
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.testbeds import MULTIROOM_ID
 from forgetting_bench.testbeds.minigrid.env import MultiRoomCoverageEnv
-from forgetting_bench.testbeds.minigrid.run import MiniGridConfig, pretrain, run_minigrid
+from forgetting_bench.testbeds.minigrid.run import MiniGridConfig, run_minigrid
 
 TINY = dict(
     n_envs=2, n_steps=128, pretrain_steps=256, steps=512, eval_every=256, eval_episodes=2,
@@ -96,14 +96,16 @@ def test_bad_env_arguments_and_configs_are_refused_in_one_line() -> None:
     config = MiniGridConfig(**TINY)
     with pytest.raises(ConfigError, match=r"method 'em' keeps .* needs an off-policy agent"):
         run_minigrid(config, 0, registry.methods["em"].configure("em", {}))
+    with pytest.raises(ConfigError, match="method 'bcel' clones the expert's actions under a"):
+        run_minigrid(config, 0, registry.methods["bcel"].configure("bcel", {}))
     with pytest.raises(ConfigError, match="invalid train_last=3 for method 'finetune-last'"):
         run_minigrid(config, 0, method("finetune-last", train_last=3))
 
 
 def test_ppo_s_categorical_log_likelihood_is_sb3_s() -> None:
     config = MiniGridConfig(**TINY)
-    model = PPO_FAMILY.load(pretrain(config, 0) / "model.zip", None)
-    obs = torch.as_tensor(np.load(pretrain(config, 0) / "states.npz")["observations"][:30])
+    model = PPO_FAMILY.load(config.pretrain(0) / "model.zip", None)
+    obs = torch.as_tensor(np.load(config.pretrain(0) / "states.npz")["observations"][:30])
     actions = torch.arange(30) % 4
     dist = model.policy.get_distribution(obs)
     assert isinstance(dist, CategoricalDistribution)
@@ -133,5 +135,5 @@ def test_a_run_probes_every_room_and_resumes_to_the_same_numbers(tmp_path: Path)
     finetune = run_minigrid(config, 0, method("finetune")).metrics
     scratch = run_minigrid(config, 0, method("scratch")).metrics
     assert finetune["kl_prior"].iloc[0] == 0 and scratch["kl_prior"].iloc[0] > 0
-    cache = Path(pretrain(config, 0)).parent
+    cache = config.pretrain(0).parent
     assert len([p for p in cache.iterdir() if p.name.startswith("minigrid-")]) == 1

@@ -51,9 +51,7 @@ def bot_data(env: UnlockPickupStagesEnv, seeds: list[int]) -> tuple[np.ndarray, 
     return observations, actions
 
 
-def stage_states(
-    env: UnlockPickupStagesEnv, seeds: list[int]
-) -> list[list[UnlockPickupStagesEnv]]:
+def stage_states(env: UnlockPickupStagesEnv, seeds: list[int]) -> list[list[UnlockPickupStagesEnv]]:
     """``states[k]``: the saved states at the start of stage ``k`` of the bot's episode of each
     seed (an episode that never reached stage ``k`` adds none to it)."""
     episodes = [bot_episode(env, seed) for seed in seeds]

@@ -29,6 +29,7 @@ from forgetting_bench import registry
 from forgetting_bench.agents.families import PPO_FAMILY
 from forgetting_bench.config import require
 from forgetting_bench.methods import MethodConfig
+from forgetting_bench.runs.result import RunResult
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_json, content_key
 from forgetting_bench.testbeds import discrete
@@ -175,6 +176,6 @@ def resolved(config: BabyAIConfig) -> dict[str, Any]:
 
 def run_babyai(
     config: BabyAIConfig, seed: int, method: MethodConfig, work_dir: Path | None = None
-):
+) -> RunResult:
     check(config, method)
     return discrete.run_discrete(config, seed, method, work_dir)

@@ -3,8 +3,24 @@
 from __future__ import annotations
 
 from forgetting_bench.testbeds import Testbed
-from forgetting_bench.testbeds.minigrid.report import section
-from forgetting_bench.testbeds.minigrid.run import MiniGridConfig, check, resolved, run_minigrid
+from forgetting_bench.testbeds.discrete_report import Section
+from forgetting_bench.testbeds.minigrid.run import (
+    SCRATCH_IGNORES,
+    MiniGridConfig,
+    check,
+    resolved,
+    run_minigrid,
+)
+
+section = Section(
+    "minigrid",
+    MiniGridConfig,
+    "## MiniGrid state coverage (FPC's Montezuma setting, SPEC §1.4)",
+    "PPO pre-trained with episodes starting in the far rooms (FAR), fine-tuned with episodes "
+    "starting in room 0.",
+    SCRATCH_IGNORES,
+    part="room",
+)
 
 TESTBED = Testbed(
     "MiniGrid multi-room state coverage (FPC's Montezuma setting at CPU scale): PPO "
