@@ -155,8 +155,9 @@ class DiscreteConfig(ABC):
         )  # fmt: skip
 
     def describe_parts(self) -> dict[str, Any]:
-        """The parts as a cell's ``config.json`` records them (``resolved.parts``), which is
-        what the report reads."""
+        """The parts as a cell's ``config.json`` records them (``resolved.parts``): what its
+        ``<prefix><k>`` columns are, read later without the code (the report makes the config
+        from the cell's parameters instead)."""
         return {"prefix": self.prefix, "names": list(self.parts), "far": list(self.far)}
 
 
