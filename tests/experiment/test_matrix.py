@@ -81,7 +81,10 @@ params.apple = { finetune_episodes = 100 }
         ("[[experiment]\n", "malformed TOML in matrix 'm'"),
         ("x = 1\n" + BASE, "unknown key in matrix 'm' 'x'; known: default_preset, description"),
         ("", "matrix 'm' has no [[experiment]] tables"),
-        (BASE.replace('"apple"', '"aple"'), "unknown testbed 'aple'; known: apple, mdp"),
+        (
+            BASE.replace('"apple"', '"aple"'),
+            "unknown testbed 'aple'; known: apple, babyai, mdp, minigrid, robotic",
+        ),
         (BASE.replace('"scratch"', '"ewc"'), "unknown method 'ewc'; known: finetune, scratch"),
         (
             BASE.replace("params.M", "params.MM"),
