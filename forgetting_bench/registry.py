@@ -207,6 +207,7 @@ testbeds: Registry[Any] = Registry(
         "robotic": "forgetting_bench.testbeds.robotic.testbed:TESTBED",
         "minigrid": "forgetting_bench.testbeds.minigrid.testbed:TESTBED",
         "babyai": "forgetting_bench.testbeds.babyai.testbed:TESTBED",
+        "montezuma": "forgetting_bench.testbeds.montezuma.testbed:TESTBED",
     },
 )
 """Testbeds (:class:`~forgetting_bench.testbeds.Testbed`)."""

@@ -99,7 +99,8 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
     [
         (
             ["run", "nope", "--out", "{out}"],
-            "unknown matrix 'nope'; known: babyai, bc-memory, main, minigrid, network-size, "
+            "unknown matrix 'nope'; known: babyai, bc-memory, main, minigrid, montezuma, "
+            "network-size, "
             "other-sequences, ppo, prefix, ptgm, ptgm-ablations, reset-last-layer, toy, vpt, "
             "vpt-ppo",
         ),
@@ -247,7 +248,9 @@ def test_a_vpt_smoke_cell_runs_from_its_matrix_and_is_reported(
     assert code == 0 and "| vpt-kl-last" in (tmp_path / "report" / "report.md").read_text()
 
 
-@pytest.mark.parametrize(("matrix", "part"), [("minigrid", "room"), ("babyai", "stage")])
+@pytest.mark.parametrize(
+    ("matrix", "part"), [("minigrid", "room"), ("babyai", "stage"), ("montezuma", "part")]
+)
 def test_a_discrete_smoke_matrix_runs_and_is_reported(
     matrix: str,
     part: str,
@@ -255,9 +258,9 @@ def test_a_discrete_smoke_matrix_runs_and_is_reported(
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """minigrid:smoke and babyai:smoke end to end from the CLI: π_pre (PPO from the far rooms;
-    the BabyAI bot's clone), its five methods, and the report's section with its tables and
-    figures."""
+    """minigrid:smoke, babyai:smoke and montezuma:smoke end to end from the CLI: π_pre (PPO
+    from the far rooms; the BabyAI bot's clone; RND-PPO from Room 7), its five methods, and the
+    report's section with its tables and figures."""
     monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "out"
     code, printed, _ = run(capsys, "run", f"{matrix}:smoke", "--out", str(out), "--no-progress")

@@ -6,7 +6,8 @@ method (:class:`~forgetting_bench.methods.MethodConfig`: its regularisers, its e
 then the heads' reset), learn in chunks that a checkpoint can end and resume, and hand the
 networks to the probes. The registry (:data:`forgetting_bench.registry.families`) holds
 ``sac`` (:data:`SAC_FAMILY`) and ``ppo`` (:data:`PPO_FAMILY`); ``docs/extending.md`` shows how to
-add one.
+add one. :data:`RND_FAMILY` (PPO exploring with Random Network Distillation) is the Montezuma
+testbed's.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from forgetting_bench.agents.finetuning import (
 )
 from forgetting_bench.agents.ppo import RegularisedPPO
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
+from forgetting_bench.agents.rnd import RNDPPO
 from forgetting_bench.agents.sac import RegularisedSAC
 from forgetting_bench.agents.training_state import load_training_state, save_training_state
 from forgetting_bench.errors import ConfigError
@@ -316,3 +318,17 @@ PPO_FAMILY = PPOFamily(
     description="PPO with SB3's defaults and its Gaussian MLP policy; no episodic memory",
 )  # fmt: skip
 """PPO with SB3's default hyperparameters; a testbed sets ``n_steps`` (steps per rollout)."""
+
+RND_FAMILY = PPOFamily(
+    RNDPPO,
+    # Burda et al. (2018)'s Atari settings (SPEC §1.4): γ 0.999 (extrinsic) and 0.99 (intrinsic),
+    # λ 0.95, Adam lr 1e-4, 4 epochs, clip 0.1, entropy 0.001, advantages weighted 2 : 1; the
+    # value loss is the mean of both heads' (vf_coef 1). A testbed sets the rollout and the
+    # minibatch (theirs: 128 envs × 128 steps in 4 minibatches).
+    dict(learning_rate=1e-4, n_epochs=4, gamma=0.999, int_gamma=0.99, gae_lambda=0.95,
+         clip_range=0.1, ent_coef=0.001, vf_coef=1.0, max_grad_norm=0.5, ext_coef=2.0,
+         int_coef=1.0, rnd_proportion=0.25),
+    options=("n_steps", "batch_size"),
+    description="PPO with Random Network Distillation (Burda et al. 2018's settings)",
+)  # fmt: skip
+"""PPO with RND (:class:`~forgetting_bench.agents.rnd.RNDPPO`), Burda et al.'s hyperparameters."""

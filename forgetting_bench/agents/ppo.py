@@ -86,7 +86,7 @@ class RegularisedPPO(RegularisedAlgorithm, PPO):
                 values, log_prob, entropy = self.policy.evaluate_actions(
                     rollout_data.observations, actions
                 )
-                values = values.flatten()
+                values = values.reshape(rollout_data.returns.shape)  # [fb] RND: (n, 2)
                 # Normalize advantage
                 advantages = rollout_data.advantages
                 # Normalization does not make sense if mini batchsize == 1, see GH issue #325

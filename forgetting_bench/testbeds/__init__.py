@@ -7,13 +7,15 @@ report section, registered in :data:`forgetting_bench.registry.testbeds`.
 ``robotic/``    RoboticSequence of FPC §3 (Meta-World stages stitched into one episode, SAC or PPO)
 ``minigrid/``   MiniGrid multi-room state coverage (FPC's Montezuma setting at CPU scale, PPO)
 ``babyai/``     BabyAI imperfect cloning (FPC's NetHack setting at CPU scale: the bot's clone, PPO)
+``montezuma/``  Montezuma's Revenge state coverage (FPC's: from Room 7, then Room 1; PPO with RND)
 ``discrete.py`` what the discrete testbeds share: the PPO cell measured per part (room, stage)
 ``stitched.py`` :class:`~forgetting_bench.testbeds.stitched.StitchedEnv`, which stitches stages
 ==============  ===========================================================================
 
 Importing this package registers the gymnasium ids (by entry-point strings, importing no env):
 ``forgetting_bench/AppleRetrieval-v0``, ``forgetting_bench/MultiRoomCoverage-v0`` and
-``forgetting_bench/UnlockPickupStages-v0`` (which need the ``minigrid`` extra), and
+``forgetting_bench/UnlockPickupStages-v0`` (which need the ``minigrid`` extra),
+``forgetting_bench/MontezumaRooms-v0`` (the ``atari`` extra), and
 ``forgetting_bench/RoboticSequence-<name>-v<version>`` for every shipped sequence (the id's
 version is the sequence file's, bumped whenever the env's behaviour changes).
 """
@@ -68,6 +70,8 @@ MULTIROOM_ID = "forgetting_bench/MultiRoomCoverage-v0"
 """The gymnasium id of :class:`~forgetting_bench.testbeds.minigrid.env.MultiRoomCoverageEnv`."""
 UNLOCK_PICKUP_ID = "forgetting_bench/UnlockPickupStages-v0"
 """The gymnasium id of :class:`~forgetting_bench.testbeds.babyai.env.UnlockPickupStagesEnv`."""
+MONTEZUMA_ID = "forgetting_bench/MontezumaRooms-v0"
+"""The gymnasium id of :func:`~forgetting_bench.testbeds.montezuma.env.make_montezuma`."""
 
 
 def robotic_sequence_id(name: str) -> str:
@@ -81,6 +85,7 @@ def _register_envs() -> None:
         "forgetting_bench/AppleRetrieval-v0": apple,
         MULTIROOM_ID: ("forgetting_bench.testbeds.minigrid.env:MultiRoomCoverageEnv", {}),
         UNLOCK_PICKUP_ID: ("forgetting_bench.testbeds.babyai.env:UnlockPickupStagesEnv", {}),
+        MONTEZUMA_ID: ("forgetting_bench.testbeds.montezuma.env:make_montezuma", {}),
     }
     for name in shipped_sequences():
         ids[robotic_sequence_id(name)] = (

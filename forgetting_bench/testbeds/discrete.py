@@ -46,7 +46,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
 
-from forgetting_bench.agents.families import PPO_FAMILY
+from forgetting_bench.agents.families import PPO_FAMILY, PPOFamily
 from forgetting_bench.agents.sb3_logging import make_logger
 from forgetting_bench.config import require
 from forgetting_bench.methods import MethodConfig
@@ -72,8 +72,9 @@ CODE = ("agents", "regularisers/base.py", "regularisers/functional.py", "seeding
         "testbeds/discrete.py")  # fmt: skip
 """The package code every discrete artefact depends on (with the testbed's own modules)."""
 
-PACKAGES = ("gymnasium", "minigrid", "numpy", "stable-baselines3", "torch")
-"""The distributions whose versions shape an artefact's numbers (in its key)."""
+PACKAGES = ("gymnasium", "numpy", "stable-baselines3", "torch")
+"""The distributions whose versions shape every artefact's numbers (in its key; with the
+testbed's :attr:`~DiscreteConfig.packages`)."""
 
 ARTEFACT_FILES = ("model.zip", "states.npz", "summary.json")
 """What a pre-trained artefact holds; ``summary.json`` has ``parts``: π_pre's success per part."""
@@ -107,6 +108,10 @@ class DiscreteConfig(ABC):
     """The testbed's name: its seeds' purposes start with it (``minigrid/evaluation``)."""
     prefix: ClassVar[str] = "part"
     """The metrics' name of a part (``room``: ``room0``, ``room1``, ...)."""
+    packages: ClassVar[tuple[str, ...]] = ("minigrid",)
+    """The testbed's own distributions whose versions shape its artefacts (their key)."""
+    family: ClassVar[PPOFamily] = PPO_FAMILY
+    """The agent (PPO, or PPO with RND: :data:`~forgetting_bench.agents.families.RND_FAMILY`)."""
 
     def __post_init__(self) -> None:
         for name in ("width", "depth", "n_envs", "n_steps", "steps", "eval_every",
@@ -147,12 +152,21 @@ class DiscreteConfig(ABC):
         """Each part's success under the stochastic policy of ``model``, on episodes drawn from
         ``seed`` (the same for every call with one seed)."""
 
+    def hyperparameters(self) -> dict[str, Any]:
+        """The agent's hyperparameters here, over :attr:`family`'s (:data:`PPO_SETTINGS`)."""
+        return PPO_SETTINGS
+
     def settings(self, method: MethodConfig, seed: int) -> dict[str, Any]:
-        """The agent's keyword arguments (:data:`PPO_SETTINGS`, the rollout, the network)."""
-        return PPO_FAMILY.settings(
-            method, seed=seed, n_steps=self.n_steps, **PPO_SETTINGS,
-            policy_kwargs=dict(net_arch=[self.width] * self.depth),
+        """The agent's keyword arguments (:meth:`hyperparameters`, the rollout, the
+        network)."""
+        return self.family.settings(
+            method, seed=seed, n_steps=self.n_steps, **self.hyperparameters(),
+            policy_kwargs=self.policy_kwargs(),
         )  # fmt: skip
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """The policy's keyword arguments: ``depth`` layers of ``width`` on its features."""
+        return dict(net_arch=[self.width] * self.depth)
 
     def describe_parts(self) -> dict[str, Any]:
         """The parts as a cell's ``config.json`` records them (``resolved.parts``): what its
@@ -170,12 +184,13 @@ def cached_artefact(
 ) -> Path:
     """The artefact of π_pre for ``config`` and ``seed`` in the cache (:func:`cache_dir`),
     ``build(key_inputs, staging)`` writing :data:`ARTEFACT_FILES` if it is not whole. Its key
-    hashes the config's ``fields``, the seed, :data:`PPO_SETTINGS`, the fingerprint of
-    :data:`CODE` and the testbed's ``code``, and the versions of :data:`PACKAGES`."""
+    hashes the config's ``fields``, the seed, its hyperparameters, the fingerprint of
+    :data:`CODE` and the testbed's ``code``, and the versions of :data:`PACKAGES` and the
+    testbed's ``packages``."""
     inputs = {
         "config": {name: getattr(config, name) for name in fields},
-        "seed": seed, "ppo": PPO_SETTINGS,
-        "code": code_fingerprint(*CODE, *code), "packages": package_versions(*PACKAGES),
+        "seed": seed, "ppo": config.hyperparameters(), "code": code_fingerprint(*CODE, *code),
+        "packages": package_versions(*PACKAGES, *config.packages),
     }  # fmt: skip
     key = f"{config.testbed}-{content_key(inputs)}"
     return cached_build(
@@ -204,6 +219,26 @@ def success_rate(model: Any, episodes: Iterable[tuple[gym.Env, np.ndarray]]) -> 
     return solved / played
 
 
+def visit(
+    model: Any, env: gym.Env, n: int, episode_seed: Callable[[int], int], dtype: Any = np.float32
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` states the stochastic policy of ``model`` visits on ``env`` (episode ``i`` seeded
+    ``episode_seed(i)``), as ``dtype``, with its sampled actions there."""
+    observations, actions = [], []
+    episode = 0
+    while len(observations) < n:
+        obs, _ = env.reset(seed=episode_seed(episode))
+        done = False
+        while not done and len(observations) < n:
+            action = int(model.predict(obs, deterministic=False)[0])
+            observations.append(obs)
+            actions.append(action)
+            obs, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+        episode += 1
+    return np.asarray(observations, dtype), np.asarray(actions, np.int64)
+
+
 def sampled_actions(model: Any, observations: np.ndarray, seed: int) -> np.ndarray:
     """π's sampled action at each of ``observations`` (its stochastic policy), drawn from
     ``seed``."""
@@ -222,7 +257,7 @@ def check(config: DiscreteConfig, method: MethodConfig, testbed: str) -> None:
         not method.from_play,
         f"method {method.name!r} learns from play data, which testbed {testbed!r} has none of",
     )
-    PPO_FAMILY.check("ppo", method)
+    config.family.check("ppo", method)
     require(
         method.train_last is None or method.train_last <= config.depth + 1,
         f"invalid train_last={method.train_last} for method {method.name!r}; valid: 1 .. "
@@ -230,11 +265,12 @@ def check(config: DiscreteConfig, method: MethodConfig, testbed: str) -> None:
     )
 
 
-def resolved_agent() -> dict[str, Any]:
+def resolved_agent(config: DiscreteConfig) -> dict[str, Any]:
     """The agent's algorithm and hyperparameters, for a cell's ``config.json``."""
+    family = config.family
     return {
-        "algorithm": PPO_FAMILY.algorithm.__name__,
-        "hyperparameters": {**PPO_FAMILY.hyperparameters, **PPO_SETTINGS},
+        "algorithm": family.algorithm.__name__,
+        "hyperparameters": {**family.hyperparameters, **config.hyperparameters()},
     }
 
 
@@ -268,7 +304,7 @@ class FineTuning:
         )
         self.settings = config.settings(method, seed)
         self.env = config.training_env()
-        self.pretrained = PPO_FAMILY.load(artefact / "model.zip", self.env, **self.settings)
+        self.pretrained = config.family.load(artefact / "model.zip", self.env, **self.settings)
         self.prior = copy.deepcopy(self.pretrained.policy)  # π_pre, before anything changes it
         rng = np.random.default_rng(derive_seed(seed, f"{config.testbed}/probe-states"))
         n = min(config.probe_states, len(observations))
@@ -281,11 +317,11 @@ class FineTuning:
     def start(self) -> None:
         model = self.pretrained
         if self.method.from_scratch:
-            model = PPO_FAMILY.new(type(model.policy), self.env, **self.settings)
-        self.model = PPO_FAMILY.start(model, self.method, self.data, None, ())
+            model = self.config.family.new(type(model.policy), self.env, **self.settings)
+        self.model = self.config.family.start(model, self.method, self.data, None, ())
 
     def resume(self, directory: Path) -> None:
-        self.model = PPO_FAMILY.resume(directory, self.env, self.method)
+        self.model = self.config.family.resume(directory, self.env, self.method)
 
     def evaluate(self, step: int) -> dict[str, Any]:
         config, model = self.config, self.model
@@ -296,11 +332,11 @@ class FineTuning:
                 "far": float(np.mean([parts[k] for k in config.far]))}  # fmt: skip
         obs = self.probe_observations
         for name, actions in self.probe_actions.items():
-            row[name] = float(PPO_FAMILY.log_likelihood(model.policy, obs, actions).mean())
+            row[name] = float(config.family.log_likelihood(model.policy, obs, actions).mean())
+        network = config.family.policy_network
         row["kl_prior"] = kl_from_prior(
-            PPO_FAMILY.policy_network(self.prior), PPO_FAMILY.policy_network(model.policy), obs,
-            sb3_dist_params,
-        )  # fmt: skip
+            network(self.prior), network(model.policy), obs, sb3_dist_params
+        )
         return row
 
 
@@ -323,7 +359,7 @@ def _run(
         if step > 0:
             index = step // config.eval_every
             chunk = derive_seed(seed, f"{config.testbed}/training-episode", index)
-            PPO_FAMILY.learn(model, config.eval_every, chunk, first=step == config.eval_every)
+            config.family.learn(model, config.eval_every, chunk, first=step == config.eval_every)
         row = run.evaluate(step)
         record.add(row, None)
         if work_dir is None:
@@ -336,7 +372,7 @@ def _run(
                        pretrained=row["far"])  # fmt: skip
         if step < config.steps:
             with Checkpoints(work_dir / CHECKPOINTS).write(step) as directory:
-                PPO_FAMILY.save(model, directory)
+                config.family.save(model, directory)
                 record.save(directory)
     metrics = pd.DataFrame(record.rows)
     return RunResult(

@@ -16,7 +16,6 @@ from gymnasium.utils.env_checker import check_env
 from forgetting_bench import registry
 from forgetting_bench.agents.families import PPO_FAMILY
 from forgetting_bench.errors import ConfigError
-from forgetting_bench.methods import MethodConfig
 from forgetting_bench.testbeds import UNLOCK_PICKUP_ID
 from forgetting_bench.testbeds.babyai.bot import bot_data, bot_episode, stage_states
 from forgetting_bench.testbeds.babyai.env import UnlockPickupStagesEnv
@@ -28,15 +27,7 @@ TINY = dict(
 )  # fmt: skip
 
 
-def method(name: str, **params: object) -> MethodConfig:
-    if name == "bc":
-        params.setdefault("memory_size", 50)
-    return registry.methods[name].configure(name, params)
-
-
-@pytest.fixture(autouse=True)
-def _cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path_factory.getbasetemp() / "ba"))
+pytestmark = pytest.mark.usefixtures("discrete_cache")
 
 
 def _layout(env: UnlockPickupStagesEnv) -> list:
@@ -112,7 +103,7 @@ def test_more_cloning_makes_a_better_clone() -> None:
     assert logliks[1] > logliks[0] + 0.5, logliks
 
 
-def test_a_run_probes_every_stage_and_resumes_to_the_same_numbers(tmp_path: Path) -> None:
+def test_a_run_probes_every_stage_and_resumes_to_the_same_numbers(tmp_path: Path, method) -> None:
     config = BabyAIConfig(**TINY)
     for name in ("bc", "kl"):
         work_dir = tmp_path / name

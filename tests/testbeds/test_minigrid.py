@@ -16,7 +16,6 @@ from stable_baselines3.common.distributions import CategoricalDistribution
 from forgetting_bench import registry
 from forgetting_bench.agents.families import PPO_FAMILY
 from forgetting_bench.errors import ConfigError
-from forgetting_bench.methods import MethodConfig
 from forgetting_bench.testbeds import MULTIROOM_ID
 from forgetting_bench.testbeds.minigrid.env import MultiRoomCoverageEnv
 from forgetting_bench.testbeds.minigrid.run import MiniGridConfig, run_minigrid
@@ -27,15 +26,7 @@ TINY = dict(
 )  # fmt: skip
 
 
-def method(name: str, **params: object) -> MethodConfig:
-    if name == "bc":
-        params.setdefault("memory_size", 50)
-    return registry.methods[name].configure(name, params)
-
-
-@pytest.fixture(autouse=True)
-def _cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path_factory.getbasetemp() / "mg"))
+pytestmark = pytest.mark.usefixtures("discrete_cache")
 
 
 def test_the_env_has_a_gym_id_passes_the_checker_and_keeps_one_layout() -> None:
@@ -86,7 +77,7 @@ def test_stepping_onto_the_goal_is_a_success_with_minigrid_s_reward() -> None:
     assert reward == pytest.approx(1 - 0.9 * 1 / env.max_steps)
 
 
-def test_bad_env_arguments_and_configs_are_refused_in_one_line() -> None:
+def test_bad_env_arguments_and_configs_are_refused_in_one_line(method) -> None:
     with pytest.raises(ValueError, match=r"invalid start_rooms=\(4,\); valid: rooms in 0 \.\. 3"):
         MultiRoomCoverageEnv(start_rooms=(4,))
     with pytest.raises(ConfigError, match=r"invalid far_rooms=4; valid: 1 \.\. 3"):
@@ -115,7 +106,7 @@ def test_ppo_s_categorical_log_likelihood_is_sb3_s() -> None:
     )  # fmt: skip
 
 
-def test_a_run_probes_every_room_and_resumes_to_the_same_numbers(tmp_path: Path) -> None:
+def test_a_run_probes_every_room_and_resumes_to_the_same_numbers(tmp_path: Path, method) -> None:
     """Each method that applies (BC, EWC, kickstarting) continued from its last checkpoint
     ends with the uninterrupted run's metrics; fine-tuning starts at π_pre (KL 0) and scratch
     does not; every method shares one pre-trained artefact."""

@@ -170,7 +170,7 @@ def resolved(config: BabyAIConfig) -> dict[str, Any]:
     }  # fmt: skip
     return {
         "layout": objects, "mission": env.mission, "parts": config.describe_parts(),
-        "agent": discrete.resolved_agent(),
+        "agent": discrete.resolved_agent(config),
     }  # fmt: skip
 
 

@@ -139,31 +139,16 @@ def _pretrain(config: MiniGridConfig, seed: int, inputs: dict[str, Any], out: Pa
         episodes = derive_seed(seed, "minigrid/pretrain-episodes")
         PPO_FAMILY.learn(model, config.pretrain_steps, episodes, first=True)
     model.save(out / "model.zip")
-    observations, actions = _visit(model, config, seed)
+    observations, actions = discrete.visit(
+        model, config.make_env(config.far), config.retained_states,
+        lambda i: derive_seed(seed, "minigrid/retained-episodes", i),
+    )  # fmt: skip
     np.savez(out / "states.npz", observations=observations, actions=actions)
     parts = config.part_success(model, derive_seed(seed, "minigrid/pretrain-evaluation"))
     atomic_write_json(out / "summary.json", {
         "parts": parts, "wall_seconds": round(time.perf_counter() - start, 1),
         "key": content_key(inputs), "key_inputs": inputs,
     })  # fmt: skip
-
-
-def _visit(model: Any, config: MiniGridConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``retained_states`` states π_pre visits from far-room starts, with its sampled actions."""
-    env = config.make_env(config.far)
-    observations, actions = [], []
-    episode = 0
-    while len(observations) < config.retained_states:
-        obs, _ = env.reset(seed=derive_seed(seed, "minigrid/retained-episodes", episode))
-        done = False
-        while not done and len(observations) < config.retained_states:
-            action = int(model.predict(obs, deterministic=False)[0])
-            observations.append(obs)
-            actions.append(action)
-            obs, _, terminated, truncated, _ = env.step(action)
-            done = terminated or truncated
-        episode += 1
-    return np.asarray(observations, np.float32), np.asarray(actions, np.int64)
 
 
 def check(config: MiniGridConfig, method: MethodConfig) -> None:
@@ -177,7 +162,7 @@ def resolved(config: MiniGridConfig) -> dict[str, Any]:
     rooms = [{"top": [int(v) for v in r.top], "size": [int(v) for v in r.size]} for r in env.rooms]
     return {
         "layout": {"rooms": rooms, "goal": [int(v) for v in env.goal_pos]},
-        "parts": config.describe_parts(), "agent": discrete.resolved_agent(),
+        "parts": config.describe_parts(), "agent": discrete.resolved_agent(config),
     }  # fmt: skip
 
 

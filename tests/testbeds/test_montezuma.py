@@ -1,0 +1,116 @@
+"""The Montezuma's Revenge state-coverage testbed: its env on the real game (the ALE's ROM),
+and its cells end to end at tiny budgets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from forgetting_bench.agents.rnd import RNDPPO
+from forgetting_bench.errors import ConfigError
+from forgetting_bench.testbeds import MONTEZUMA_ID
+from forgetting_bench.testbeds.montezuma.env import PLAYER_X, make_montezuma
+from forgetting_bench.testbeds.montezuma.run import MontezumaConfig, run_montezuma
+
+pytestmark = pytest.mark.usefixtures("discrete_cache")
+
+TINY = dict(
+    n_envs=2, n_steps=64, pretrain_steps=128, steps=256, eval_every=128, eval_episodes=1,
+    probe_steps=20, max_steps=100, retained_states=32, probe_states=16, width=16,
+    rnd_features=32, rnd_width=16,
+)  # fmt: skip
+
+RIGHT, LEFT, DOWN, NOOP = 3, 4, 5, 0
+
+
+def test_the_env_has_a_gym_id_passes_the_checker_and_starts_in_its_room() -> None:
+    for room in (1, 7):
+        env = gym.make(MONTEZUMA_ID, start_room=room)
+        check_env(env.unwrapped)
+        obs, info = env.reset(seed=0)
+        assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
+        assert env.action_space == gym.spaces.Discrete(18)
+        assert info["room"] == room and info["lives"] == 6 and not info["success"]
+    with pytest.raises(ValueError, match=r"invalid start_room=3; valid: \(1, 7\)"):
+        make_montezuma(3)
+
+
+def _room7():
+    env = make_montezuma(7, sticky=0.0, noop_max=0, end_on_success=True, end_on_life_loss=True)
+    _, info = env.reset(seed=0)
+    return env, env.unwrapped.ale, info
+
+
+def _play(env, actions) -> dict:
+    info: dict = {}
+    for action in actions:
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    return info
+
+
+def test_room_7_is_the_game_s_laser_corridor_which_a_timed_plan_leaves_by_its_ladder() -> None:
+    """The game set Room 7 up itself: walking straight in meets a laser gate (a life lost);
+    waiting 10 steps for the gates, walking to the ladder and climbing down reaches Room 11
+    alive (a success); walking back out to Room 6 is none."""
+    env, ale, info = _room7()
+    assert ale.getRAM()[PLAYER_X] < 10  # at the left edge
+    info = _play(env, [RIGHT] * 30)
+    assert info["lives"] == 5 and not info["success"]
+    successes = []
+    for wait in (9, 10, 11):
+        env, ale, info = _room7()
+        _play(env, [NOOP] * wait)
+        while ale.getRAM()[PLAYER_X] < 77 and info.get("lives", 6) == 6:
+            info = _play(env, [RIGHT])
+        info = _play(env, [DOWN] * 60)
+        successes.append((info["room"], info["success"], info["lives"]))
+    assert successes[1] == (11, True, 6)
+    assert not successes[0][1] and not successes[2][1]  # the gates' window is narrow
+    env, _, _ = _room7()
+    info = _play(env, [LEFT] * 20)
+    assert info["room"] == 6 and not info["success"]
+
+
+def test_starts_are_drawn_by_the_seed_and_the_lasers_phase() -> None:
+    env = make_montezuma(7)
+    first = [env.reset(seed=s)[1]["episode_frame_number"] for s in range(8)]
+    again = [env.reset(seed=s)[1]["episode_frame_number"] for s in range(8)]
+    assert first == again and len(set(first)) > 1
+
+
+def test_bad_configs_are_refused_in_one_line() -> None:
+    with pytest.raises(ConfigError, match=r"invalid sticky=1.0; valid: 0 <= sticky < 1"):
+        MontezumaConfig(sticky=1.0)
+    with pytest.raises(ConfigError, match="invalid minibatches=3; valid: a divisor of"):
+        MontezumaConfig(minibatches=3)
+    with pytest.raises(ConfigError, match="invalid probe_states=64; valid: <= retained_states=32"):
+        MontezumaConfig(**{**TINY, "probe_states": 64})
+
+
+def test_a_run_probes_both_rooms_and_resumes_to_the_same_numbers(tmp_path: Path, method) -> None:
+    """RND-PPO's state (its statistics, the intrinsic return) is in the checkpoint: a run
+    continued from its last one ends with the uninterrupted run's metrics."""
+    config = MontezumaConfig(**TINY)
+    work_dir = tmp_path / "kl"
+    reference = run_montezuma(config, 0, method("kl"), work_dir=work_dir)
+    assert sorted(int(p.name) for p in (work_dir / "checkpoints").iterdir()) == [0, 128]
+    resumed = run_montezuma(config, 0, method("kl"), work_dir=work_dir)  # from 128
+    pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
+    metrics = reference.metrics
+    assert list(metrics["step"]) == [0, 128, 256]
+    assert (metrics["success"] == metrics["part0"]).all() and (
+        metrics["far"] == metrics["part1"]
+    ).all()
+    states = np.load(config.pretrain(0) / "states.npz")
+    assert (
+        states["observations"].shape == (32, 4, 84, 84) and states["observations"].dtype == np.uint8
+    )
+    model = RNDPPO.load(config.pretrain(0) / "model.zip", device="cpu")
+    assert model.gamma == 0.999 and model.int_gamma == 0.99 and model.batch_size == 32
