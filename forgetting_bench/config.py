@@ -118,6 +118,13 @@ def require(condition: bool, message: str) -> None:
         raise ConfigError(message)
 
 
+def require_positive(config: object, *names: str) -> None:
+    """:func:`require` each field of ``config`` in ``names`` to be at least 1."""
+    for name in names:
+        value = getattr(config, name)
+        require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
+
+
 def parse_toml(text: str, where: str, keys: tuple[str, ...]) -> dict[str, Any]:
     """The TOML ``text`` of a data file (``where`` names it in errors) as a table whose keys are
     among ``keys``; :class:`ConfigError` for malformed TOML, :class:`UnknownNameError` for a

@@ -24,7 +24,9 @@ the PPO family runs (FT, scratch, BC, EWC, L2, kickstarting, VPT's KL, last laye
 PPO's settings (:data:`PPO_SETTINGS`) are the MiniGrid ones of ``rl-starter-files`` (torch-ac):
 Adam lr 1e-3, 4 epochs of minibatches of 256, γ 0.99, λ 0.95, clip 0.2, entropy 0.01, value
 coefficient 0.5, gradient norm 0.5, rollouts of ``n_steps`` per env over ``n_envs`` envs (their
-16 × 128 frames; ours 8 × 128 by default).
+16 × 128 frames; ours 8 × 128 by default). A testbed may name another PPO family and its own
+settings (:attr:`DiscreteConfig.family`, :meth:`DiscreteConfig.hyperparameters`): ``montezuma``
+runs PPO with Random Network Distillation on Burda et al.'s.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from forgetting_bench.agents.families import PPO_FAMILY, PPOFamily
 from forgetting_bench.agents.sb3_logging import make_logger
-from forgetting_bench.config import require
+from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.forgetting import forgetting
 from forgetting_bench.metrics.probes import kl_from_prior
@@ -114,10 +116,8 @@ class DiscreteConfig(ABC):
     """The agent (PPO, or PPO with RND: :data:`~forgetting_bench.agents.families.RND_FAMILY`)."""
 
     def __post_init__(self) -> None:
-        for name in ("width", "depth", "n_envs", "n_steps", "steps", "eval_every",
-                     "eval_episodes", "probe_states", "threads"):  # fmt: skip
-            value = getattr(self, name)
-            require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
+        require_positive(self, "width", "depth", "n_envs", "n_steps", "steps", "eval_every",
+                         "eval_episodes", "probe_states", "threads")  # fmt: skip
         rollout = self.n_envs * self.n_steps
         require(
             self.eval_every % rollout == 0,

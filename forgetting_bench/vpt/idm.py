@@ -28,7 +28,7 @@ from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
 from torch.nn import functional as F
 
-from forgetting_bench.config import require
+from forgetting_bench.config import require, require_positive
 from forgetting_bench.ptgm.data import PlayData
 from forgetting_bench.ptgm.goals import standardisation
 from forgetting_bench.ptgm.training import TrainingHistory, fit_keeping_best, split_episodes
@@ -55,9 +55,7 @@ class IDMConfig:
     def __post_init__(self) -> None:
         require(self.window >= 0, f"invalid window={self.window!r}; valid: >= 0")
         require(len(self.hidden) >= 1, "hidden needs at least one layer")
-        for name in ("epochs", "batch_size"):
-            value = getattr(self, name)
-            require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
+        require_positive(self, "epochs", "batch_size")
         require(self.lr > 0, f"invalid lr={self.lr!r}; valid: > 0")
 
 

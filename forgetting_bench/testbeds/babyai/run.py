@@ -27,7 +27,7 @@ from stable_baselines3.common.logger import Logger
 
 from forgetting_bench import registry
 from forgetting_bench.agents.families import PPO_FAMILY
-from forgetting_bench.config import require
+from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.seeding import derive_seed
@@ -68,9 +68,7 @@ class BabyAIConfig(discrete.DiscreteConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("max_steps", "clone_episodes"):
-            value = getattr(self, name)
-            require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
+        require_positive(self, "max_steps", "clone_episodes")
         require(self.clone_epochs >= 0, f"invalid clone_epochs={self.clone_epochs}; valid: >= 0")
 
     @property

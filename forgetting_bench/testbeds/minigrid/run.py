@@ -22,7 +22,7 @@ from stable_baselines3.common.logger import Logger
 
 from forgetting_bench import registry
 from forgetting_bench.agents.families import PPO_FAMILY
-from forgetting_bench.config import require
+from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.seeding import derive_seed
@@ -70,9 +70,7 @@ class MiniGridConfig(discrete.DiscreteConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("steps_per_room", "retained_states"):
-            value = getattr(self, name)
-            require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
+        require_positive(self, "steps_per_room", "retained_states")
         require(self.rooms >= 2, f"invalid rooms={self.rooms}; valid: >= 2")
         require(self.room_size >= 4, f"invalid room_size={self.room_size}; valid: >= 4")
         require(

@@ -12,17 +12,18 @@ Room 7 only after several rooms. Here the game is reset and the RAM moved to Roo
 the room) at its right edge (byte 42, the player's x, set to 140; its y is the start's, the
 height of the corridor the two rooms share); walking right then makes *the game* enter Room 7
 and set up its lasers, key and door as it does for a player, who arrives with what the game's
-start gives (6 lives, no items, score 0). (Moving the room byte in place instead gave a Room
-7 whose objects were not where the game's own entry puts them.) The start is tested: the game's own Room 7, where walking
-straight in loses a life and one timed plan leaves by the ladder. Episodes from Room 7 are
-drawn by the sticky actions and by 0–``noop_max`` no-op steps after arriving (the lasers'
-phase).
+start gives (6 lives, no items, score 0). Moving the room byte in place instead gave a Room 7
+whose objects were not where the game's own entry puts them. The start is tested: the game's
+own Room 7, where walking straight in loses a life and one timed plan leaves by the ladder.
+Episodes from Room 7 are drawn by the sticky actions and by 0–``noop_max`` no-op steps after
+arriving (the lasers' phase).
 
-**Success.** A room's success is leaving it alive for a new room (the room byte changes to
-neither the start room nor the one the agent came from, Room 6, with no life lost) or
-collecting a reward (an item, a key, a coin): SPEC §1.4's Room 7 probe. Walking back out to
-Room 6 is not a success (a random agent would then solve Room 7 in most episodes). In Room 1
-it is the key (100 points), since the doors out need it.
+**Success.** A room's success is leaving it alive for a new room (the room byte changes from
+the start room to neither itself nor the one the agent came from, Room 6, with no life lost)
+or collecting a reward in it (an item, a key, a coin): SPEC §1.4's Room 7 probe. Walking back
+out to Room 6, collecting Room 6's item by its edge or going on from Room 6 elsewhere is not
+(a random agent would then solve Room 7 in most episodes). In Room 1 it is the key (100
+points), since the doors out need it.
 
 Observation: Atari preprocessing as Burda et al. (2018) and Machado et al. (2018): frames
 max-pooled over 4 skipped frames, grey, 84 × 84, the last 4 stacked: ``Box(0, 255, (4, 84, 84),
@@ -88,6 +89,7 @@ class MontezumaRooms(gym.Wrapper):
         self.lives, self.solved = self.ale.lives(), False
         came_from = [ENTRY[self.start_room][0]] if self.start_room in ENTRY else []
         self.known = {self.start_room, *came_from}  # rooms whose reaching is no success
+        self.previous = self.room
         return obs, self._info(info)
 
     @property
@@ -99,7 +101,10 @@ class MontezumaRooms(gym.Wrapper):
         lives = self.ale.lives()
         died = lives < self.lives
         self.lives = lives
-        if not died and (reward > 0 or self.room not in self.known):
+        room, before = self.room, self.previous
+        self.previous = room
+        left = before == self.start_room and room not in self.known
+        if not died and ((reward > 0 and room == self.start_room) or left):
             self.solved = True
         terminated = bool(
             terminated or (self.end_on_success and self.solved) or (self.end_on_life_loss and died)

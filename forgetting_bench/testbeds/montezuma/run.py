@@ -24,7 +24,7 @@ from stable_baselines3.common.logger import Logger
 
 from forgetting_bench import registry
 from forgetting_bench.agents.families import RND_FAMILY, PPOFamily
-from forgetting_bench.config import require
+from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.seeding import derive_seed
@@ -86,10 +86,8 @@ class MontezumaConfig(discrete.DiscreteConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("minibatches", "max_steps", "probe_steps", "rnd_features", "rnd_width",
-                     "retained_states"):  # fmt: skip
-            value = getattr(self, name)
-            require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
+        require_positive(self, "minibatches", "max_steps", "probe_steps", "rnd_features",
+                         "rnd_width", "retained_states")  # fmt: skip
         require(0 <= self.sticky < 1, f"invalid sticky={self.sticky!r}; valid: 0 <= sticky < 1")
         require(self.noop_max >= 0, f"invalid noop_max={self.noop_max!r}; valid: >= 0")
         require(self.pretrain_steps >= 0, f"invalid pretrain_steps={self.pretrain_steps}")

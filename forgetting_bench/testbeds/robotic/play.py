@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from forgetting_bench.config import require, to_dict
+from forgetting_bench.config import require, require_positive, to_dict
 from forgetting_bench.errors import ConfigError
 from forgetting_bench.provenance import code_fingerprint, package_versions
 from forgetting_bench.ptgm.data import PlayData
@@ -137,9 +137,7 @@ class PlayConfig:
 
     def __post_init__(self) -> None:
         load_sequence(self.sequence)
-        for name in ("episodes", "max_steps", "segment_min", "pause_min"):
-            value = getattr(self, name)
-            require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
+        require_positive(self, "episodes", "max_steps", "segment_min", "pause_min")
         for low, high in (("segment_min", "segment_max"), ("pause_min", "pause_max")):
             require(
                 getattr(self, high) >= getattr(self, low),
