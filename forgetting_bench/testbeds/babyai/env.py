@@ -45,6 +45,14 @@ STAGES = ("pick up the key", "open the door", "pick up the box")
 """What each stage asks for."""
 
 
+GRID_SCALE = np.array(
+    [max(OBJECT_TO_IDX.values()), max(COLOR_TO_IDX.values()), max(*STATE_TO_IDX.values(), 3)],
+    np.float32,
+)
+"""The largest value of each channel of the grid's encoding: object, colour, and state (a
+door's, 0 .. 2, or the agent's direction, 0 .. 3)."""
+
+
 class UnlockPickupStagesEnv(UnlockPickup):
     """UnlockPickup (two rooms of side 6) on the layout drawn from ``layout_seed``.
 
@@ -101,16 +109,11 @@ class UnlockPickupStagesEnv(UnlockPickup):
         grid[self.agent_pos[0], self.agent_pos[1]] = (
             OBJECT_TO_IDX["agent"], COLOR_TO_IDX["red"], self.agent_dir
         )  # fmt: skip
-        # The state channel holds a door's state (0 .. 2) or the agent's direction (0 .. 3).
-        scale = np.array(
-            [max(OBJECT_TO_IDX.values()), max(COLOR_TO_IDX.values()),
-             max(*STATE_TO_IDX.values(), 3)], np.float32,
-        )  # fmt: skip
         carried = np.zeros(len(OBJECT_TO_IDX) + len(COLOR_TO_IDX), np.float32)
         if self.carrying is not None:
             carried[OBJECT_TO_IDX[self.carrying.type]] = 1.0
             carried[len(OBJECT_TO_IDX) + COLOR_TO_IDX[self.carrying.color]] = 1.0
-        return np.concatenate([(grid / scale).reshape(-1), carried])
+        return np.concatenate([(grid / GRID_SCALE).reshape(-1), carried])
 
     def snapshot(self) -> UnlockPickupStagesEnv:
         """The whole current state, to :meth:`restore` later (a deep copy)."""

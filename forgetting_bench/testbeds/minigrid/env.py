@@ -49,6 +49,13 @@ ACTIONS = (
 Observation = Literal["pose", "view"]
 
 
+VIEW_SCALE = np.array(
+    [max(OBJECT_TO_IDX.values()), max(COLOR_TO_IDX.values()), max(STATE_TO_IDX.values())],
+    np.float32,
+)
+"""The largest index of each channel of MiniGrid's view (object, colour, state)."""
+
+
 class MultiRoomCoverageEnv(MultiRoomEnv):
     """A fixed chain of ``rooms`` MiniGrid rooms (each side 4 .. ``room_size`` cells, walls
     included), drawn from ``layout_seed``; episodes start in one of ``start_rooms`` (0 is the
@@ -138,11 +145,7 @@ class MultiRoomCoverageEnv(MultiRoomEnv):
     def _encode(self, obs: dict[str, Any]) -> np.ndarray:
         direction = np.eye(4, dtype=np.float32)[self.agent_dir]
         if self.observation == "view":
-            scale = np.array(
-                [max(OBJECT_TO_IDX.values()), max(COLOR_TO_IDX.values()),
-                 max(STATE_TO_IDX.values())], np.float32,
-            )  # fmt: skip
-            return np.concatenate([(obs["image"] / scale).reshape(-1), direction]).astype(
+            return np.concatenate([(obs["image"] / VIEW_SCALE).reshape(-1), direction]).astype(
                 np.float32
             )
         x, y = (int(v) for v in self.agent_pos)
