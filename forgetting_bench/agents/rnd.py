@@ -125,8 +125,8 @@ class RND(nn.Module):
     def whiten(self, observations: Tensor) -> Tensor:
         """The networks' input: the (last frame of the) observation, whitened, clipped."""
         x = observations[:, -1:] if self.image else observations.flatten(1)
-        x = (x.to(th.float64) - self.obs_rms.mean) / th.sqrt(self.obs_rms.var + 1e-8)
-        return x.clamp(-5.0, 5.0).to(th.float32)
+        mean, std = self.obs_rms.mean.float(), th.sqrt(self.obs_rms.var + 1e-8).float()
+        return ((x.float() - mean) / std).clamp(-5.0, 5.0)
 
     def update_statistics(self, observations: Tensor) -> None:
         """Take ``observations`` into the running statistics of :meth:`whiten`."""
@@ -146,10 +146,12 @@ class RND(nn.Module):
             return self.errors(observations)
 
     def loss(self, observations: Tensor, proportion: float = 1.0) -> Tensor:
-        """The predictor's loss on a random ``proportion`` of ``observations``."""
-        errors = self.errors(observations)
-        mask = (th.rand(len(errors), device=errors.device) < proportion).to(errors.dtype)
-        return (errors * mask).sum() / mask.sum().clamp(min=1.0)
+        """The predictor's loss (mean error) on a random ``proportion`` of ``observations``
+        (each kept with that probability; 0 when none is)."""
+        keep = th.rand(len(observations), device=observations.device) < proportion
+        if not keep.any():
+            return self.predictor[-1].bias.sum() * 0.0  # no state: no gradient, but a graph
+        return self.errors(observations[keep]).mean()
 
 
 def nonepisodic_gae(
