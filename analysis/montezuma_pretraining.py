@@ -1,7 +1,7 @@
 """How fast RND-PPO learns Room 7 from Room 7 starts (issue 15, part 3): the pre-training of
 ``MontezumaConfig``'s defaults (but ``pretrain_steps``), with both rooms' probes every
 ``--every`` steps, for each seed of ``--seeds``. Writes ``OUT/pretraining.csv`` (seed, step,
-Room 1's and Room 7's success, the mean intrinsic reward of the last rollout) as it goes.
+Room 1's and Room 7's success) as it goes.
 
     python analysis/montezuma_pretraining.py [--seeds 0] [--steps 204800] [--every 20480]
         [--out montezuma-pretraining]
@@ -46,9 +46,7 @@ def main() -> None:
                 episodes = derive_seed(seed, "analysis/montezuma-pretraining", step)
                 RND_FAMILY.learn(model, args.every, episodes, first=step == args.every)
             room1, room7 = config.part_success(model, derive_seed(seed, "analysis/montezuma-probe"))
-            bonus = model.logger.name_to_value.get("rollout/int_reward", float("nan"))
-            rows.append({"seed": seed, "step": step, "room1": room1, "room7": room7,
-                         "int_reward": bonus})  # fmt: skip
+            rows.append({"seed": seed, "step": step, "room1": room1, "room7": room7})
             print(rows[-1], flush=True)
             atomic_write_text(args.out / "pretraining.csv", pd.DataFrame(rows).to_csv(index=False))
 

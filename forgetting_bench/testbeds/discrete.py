@@ -34,6 +34,7 @@ from __future__ import annotations
 import copy
 import json
 import shutil
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -48,6 +49,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
 
+from forgetting_bench import registry
 from forgetting_bench.agents.families import PPO_FAMILY, PPOFamily
 from forgetting_bench.agents.sb3_logging import make_logger
 from forgetting_bench.config import require, require_positive
@@ -62,7 +64,7 @@ from forgetting_bench.runs.result import RunResult
 from forgetting_bench.runs.resume import Record, resume
 from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
 from forgetting_bench.seeding import derive_seed
-from forgetting_bench.storage import cache_dir, cached_build, content_key
+from forgetting_bench.storage import atomic_write_json, cache_dir, cached_build, content_key
 
 PPO_SETTINGS = dict(
     learning_rate=1e-3, batch_size=256, n_epochs=4, gamma=0.99, gae_lambda=0.95,
@@ -217,6 +219,42 @@ def success_rate(model: Any, episodes: Iterable[tuple[gym.Env, np.ndarray]]) -> 
         solved += bool(info.get("success"))
         played += 1
     return solved / played
+
+
+def pretrain_rl(
+    config: DiscreteConfig,
+    seed: int,
+    inputs: dict[str, Any],
+    out: Path,
+    policy: str,
+    env: VecEnv,
+    retain_on: gym.Env,
+    dtype: Any = np.float32,
+) -> None:
+    """Write the artefact (:data:`ARTEFACT_FILES`) of a π_pre learnt by RL: a fresh agent of
+    ``config.family`` (``policy``: SB3's name) trained on ``env`` for ``config.pretrain_steps``;
+    then ``config.retained_states`` states it visits on ``retain_on`` (as ``dtype``), with its
+    sampled actions; ``summary.json`` has each part's success and the key's ``inputs``."""
+    start = time.perf_counter()
+    testbed = config.testbed
+    settings = config.settings(registry.methods["finetune"].configure("finetune", {}), seed)
+    settings["seed"] = derive_seed(seed, f"{testbed}/pretrain") % 2**32
+    model = config.family.new(policy, env, **settings)
+    model.set_logger(Logger(None, []))
+    steps = config.pretrain_steps  # type: ignore[attr-defined]
+    if steps:
+        config.family.learn(model, steps, derive_seed(seed, f"{testbed}/pretrain-episodes"), True)
+    model.save(out / "model.zip")
+    observations, actions = visit(
+        model, retain_on, config.retained_states,  # type: ignore[attr-defined]
+        lambda i: derive_seed(seed, f"{testbed}/retained-episodes", i), dtype,
+    )  # fmt: skip
+    np.savez(out / "states.npz", observations=observations, actions=actions)
+    parts = config.part_success(model, derive_seed(seed, f"{testbed}/pretrain-evaluation"))
+    atomic_write_json(out / "summary.json", {
+        "parts": parts, "wall_seconds": round(time.perf_counter() - start, 1),
+        "key": content_key(inputs), "key_inputs": inputs,
+    })  # fmt: skip
 
 
 def visit(

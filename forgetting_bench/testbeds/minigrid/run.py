@@ -12,21 +12,14 @@ seed. The cell itself (methods, probes, checkpoints, PPO's settings) is
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-import numpy as np
-from stable_baselines3.common.logger import Logger
-
-from forgetting_bench import registry
-from forgetting_bench.agents.families import PPO_FAMILY
 from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.seeding import derive_seed
-from forgetting_bench.storage import atomic_write_json, content_key
 from forgetting_bench.testbeds import discrete
 from forgetting_bench.testbeds.minigrid.env import MultiRoomCoverageEnv
 
@@ -126,27 +119,10 @@ class MiniGridConfig(discrete.DiscreteConfig):
 
 def _pretrain(config: MiniGridConfig, seed: int, inputs: dict[str, Any], out: Path) -> None:
     """PPO from the far rooms for ``pretrain_steps``; then the states π_pre visits there."""
-    start = time.perf_counter()
-    settings = config.settings(registry.methods["finetune"].configure("finetune", {}), seed)
-    model = PPO_FAMILY.new(
-        "MlpPolicy", config.training_env(config.far),
-        **{**settings, "seed": derive_seed(seed, "minigrid/pretrain") % 2**32},
+    discrete.pretrain_rl(
+        config, seed, inputs, out, "MlpPolicy", config.training_env(config.far),
+        config.make_env(config.far),
     )  # fmt: skip
-    model.set_logger(Logger(None, []))
-    if config.pretrain_steps:
-        episodes = derive_seed(seed, "minigrid/pretrain-episodes")
-        PPO_FAMILY.learn(model, config.pretrain_steps, episodes, first=True)
-    model.save(out / "model.zip")
-    observations, actions = discrete.visit(
-        model, config.make_env(config.far), config.retained_states,
-        lambda i: derive_seed(seed, "minigrid/retained-episodes", i),
-    )  # fmt: skip
-    np.savez(out / "states.npz", observations=observations, actions=actions)
-    parts = config.part_success(model, derive_seed(seed, "minigrid/pretrain-evaluation"))
-    atomic_write_json(out / "summary.json", {
-        "parts": parts, "wall_seconds": round(time.perf_counter() - start, 1),
-        "key": content_key(inputs), "key_inputs": inputs,
-    })  # fmt: skip
 
 
 def check(config: MiniGridConfig, method: MethodConfig) -> None:

@@ -13,22 +13,18 @@ probes, checkpoints) is :mod:`forgetting_bench.testbeds.discrete`'s.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium.wrappers import ClipReward
-from stable_baselines3.common.logger import Logger
 
-from forgetting_bench import registry
 from forgetting_bench.agents.families import RND_FAMILY, PPOFamily
 from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.seeding import derive_seed
-from forgetting_bench.storage import atomic_write_json, content_key
 from forgetting_bench.testbeds import discrete
 from forgetting_bench.testbeds.montezuma.env import ENTRY, make_montezuma
 
@@ -153,28 +149,12 @@ class MontezumaConfig(discrete.DiscreteConfig):
 
 
 def _pretrain(config: MontezumaConfig, seed: int, inputs: dict[str, Any], out: Path) -> None:
-    """RND-PPO from Room 7 for ``pretrain_steps``; then the Room 7 states π_pre visits."""
-    start = time.perf_counter()
-    settings = config.settings(registry.methods["finetune"].configure("finetune", {}), seed)
-    model = RND_FAMILY.new(
-        "CnnPolicy", config.training_env(ROOMS[1]),
-        **{**settings, "seed": derive_seed(seed, "montezuma/pretrain") % 2**32},
+    """RND-PPO from Room 7 for ``pretrain_steps``; then the Room 7 states π_pre visits (while
+    there: the probe's episodes)."""
+    discrete.pretrain_rl(
+        config, seed, inputs, out, "CnnPolicy", config.training_env(ROOMS[1]),
+        config.make_env(ROOMS[1], probe=True), np.uint8,
     )  # fmt: skip
-    model.set_logger(Logger(None, []))
-    if config.pretrain_steps:
-        episodes = derive_seed(seed, "montezuma/pretrain-episodes")
-        RND_FAMILY.learn(model, config.pretrain_steps, episodes, first=True)
-    model.save(out / "model.zip")
-    observations, actions = discrete.visit(  # the Room 7 states π_pre visits, while there
-        model, config.make_env(ROOMS[1], probe=True), config.retained_states,
-        lambda i: derive_seed(seed, "montezuma/retained-episodes", i), np.uint8,
-    )  # fmt: skip
-    np.savez(out / "states.npz", observations=observations, actions=actions)
-    parts = config.part_success(model, derive_seed(seed, "montezuma/pretrain-evaluation"))
-    atomic_write_json(out / "summary.json", {
-        "parts": parts, "wall_seconds": round(time.perf_counter() - start, 1),
-        "key": content_key(inputs), "key_inputs": inputs,
-    })  # fmt: skip
 
 
 def check(config: MontezumaConfig, method: MethodConfig) -> None:
