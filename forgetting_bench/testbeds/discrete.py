@@ -36,7 +36,7 @@ import json
 import shutil
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -219,6 +219,14 @@ def success_rate(model: Any, episodes: Iterable[tuple[gym.Env, np.ndarray]]) -> 
         solved += bool(info.get("success"))
         played += 1
     return solved / played
+
+
+def seeded_starts(
+    env: gym.Env, seed: int, purpose: str, n: int
+) -> Iterator[tuple[gym.Env, np.ndarray]]:
+    """``n`` episodes of ``env`` for :func:`success_rate`, episode ``i`` reset with the seed
+    of ``(seed, purpose, i)``."""
+    return ((env, env.reset(seed=derive_seed(seed, purpose, i))[0]) for i in range(n))
 
 
 def pretrain_rl(

@@ -19,7 +19,6 @@ from typing import Any, ClassVar, Literal
 from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.result import RunResult
-from forgetting_bench.seeding import derive_seed
 from forgetting_bench.testbeds import discrete
 from forgetting_bench.testbeds.minigrid.env import MultiRoomCoverageEnv
 
@@ -109,10 +108,7 @@ class MiniGridConfig(discrete.DiscreteConfig):
         success = []
         for k in range(self.rooms):
             env = self.make_env((k,))
-            starts = (
-                (env, env.reset(seed=derive_seed(seed, f"minigrid/room{k}", i))[0])
-                for i in range(self.eval_episodes)
-            )
+            starts = discrete.seeded_starts(env, seed, f"minigrid/room{k}", self.eval_episodes)
             success.append(discrete.success_rate(model, starts))
         return success
 

@@ -24,7 +24,6 @@ from forgetting_bench.agents.families import RND_FAMILY, PPOFamily
 from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.result import RunResult
-from forgetting_bench.seeding import derive_seed
 from forgetting_bench.testbeds import discrete
 from forgetting_bench.testbeds.montezuma.env import ENTRY, make_montezuma
 
@@ -140,10 +139,7 @@ class MontezumaConfig(discrete.DiscreteConfig):
         success = []
         for room in ROOMS:
             env = self.make_env(room, probe=True)
-            starts = (
-                (env, env.reset(seed=derive_seed(seed, f"montezuma/room{room}", i))[0])
-                for i in range(self.eval_episodes)
-            )
+            starts = discrete.seeded_starts(env, seed, f"montezuma/room{room}", self.eval_episodes)
             success.append(discrete.success_rate(model, starts))
         return success
 
