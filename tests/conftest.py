@@ -1,7 +1,9 @@
-"""Shared fixtures: tiny real matrices that run in seconds."""
+"""Shared fixtures: tiny real matrices that run in seconds, and what the discrete testbeds'
+tests share."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -9,6 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+from forgetting_bench import registry
+from forgetting_bench.methods import MethodConfig
 from forgetting_bench.testbeds.stitched import StitchedEnv
 
 # The test networks are tiny: one thread is as fast, and does not fight a second worker or the
@@ -81,3 +85,27 @@ class Counter(gym.Env):
 def toy_stitched() -> StitchedEnv:
     """Three toy stages of 3, 4 and 2 steps, stitched (observation: 3 + t/T + one-hot of 3)."""
     return StitchedEnv([Counter(3), Counter(4), Counter(2)])
+
+
+@pytest.fixture
+def discrete_cache(
+    tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
+) -> Path:
+    """One artefact cache for the session's discrete-testbed tests (MiniGrid, BabyAI,
+    Montezuma: keys are per testbed)."""
+    path = tmp_path_factory.getbasetemp() / "discrete-cache"
+    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(path))
+    return path
+
+
+@pytest.fixture
+def make_method() -> Callable[..., MethodConfig]:
+    """``make_method(name, **params)``: a configured method of the registry; BC on 50
+    retained states."""
+
+    def configure(name: str, **params: object) -> MethodConfig:
+        if name == "bc":
+            params.setdefault("memory_size", 50)
+        return registry.methods[name].configure(name, params)
+
+    return configure

@@ -103,12 +103,14 @@ def test_more_cloning_makes_a_better_clone() -> None:
     assert logliks[1] > logliks[0] + 0.5, logliks
 
 
-def test_a_run_probes_every_stage_and_resumes_to_the_same_numbers(tmp_path: Path, method) -> None:
+def test_a_run_probes_every_stage_and_resumes_to_the_same_numbers(
+    tmp_path: Path, make_method
+) -> None:
     config = BabyAIConfig(**TINY)
     for name in ("bc", "kl"):
         work_dir = tmp_path / name
-        reference = run_babyai(config, 0, method(name), work_dir=work_dir)
-        resumed = run_babyai(config, 0, method(name), work_dir=work_dir)  # from step 256
+        reference = run_babyai(config, 0, make_method(name), work_dir=work_dir)
+        resumed = run_babyai(config, 0, make_method(name), work_dir=work_dir)  # from step 256
         pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
     metrics = reference.metrics
     assert list(metrics["step"]) == [0, 256, 512]

@@ -77,7 +77,7 @@ def test_stepping_onto_the_goal_is_a_success_with_minigrid_s_reward() -> None:
     assert reward == pytest.approx(1 - 0.9 * 1 / env.max_steps)
 
 
-def test_bad_env_arguments_and_configs_are_refused_in_one_line(method) -> None:
+def test_bad_env_arguments_and_configs_are_refused_in_one_line(make_method) -> None:
     with pytest.raises(ValueError, match=r"invalid start_rooms=\(4,\); valid: rooms in 0 \.\. 3"):
         MultiRoomCoverageEnv(start_rooms=(4,))
     with pytest.raises(ConfigError, match=r"invalid far_rooms=4; valid: 1 \.\. 3"):
@@ -90,7 +90,7 @@ def test_bad_env_arguments_and_configs_are_refused_in_one_line(method) -> None:
     with pytest.raises(ConfigError, match="method 'bcel' clones the expert's actions under a"):
         run_minigrid(config, 0, registry.methods["bcel"].configure("bcel", {}))
     with pytest.raises(ConfigError, match="invalid train_last=3 for method 'finetune-last'"):
-        run_minigrid(config, 0, method("finetune-last", train_last=3))
+        run_minigrid(config, 0, make_method("finetune-last", train_last=3))
 
 
 def test_ppo_s_categorical_log_likelihood_is_sb3_s() -> None:
@@ -106,16 +106,18 @@ def test_ppo_s_categorical_log_likelihood_is_sb3_s() -> None:
     )  # fmt: skip
 
 
-def test_a_run_probes_every_room_and_resumes_to_the_same_numbers(tmp_path: Path, method) -> None:
+def test_a_run_probes_every_room_and_resumes_to_the_same_numbers(
+    tmp_path: Path, make_method
+) -> None:
     """Each method that applies (BC, EWC, kickstarting) continued from its last checkpoint
     ends with the uninterrupted run's metrics; fine-tuning starts at π_pre (KL 0) and scratch
     does not; every method shares one pre-trained artefact."""
     config = MiniGridConfig(**TINY)
     for name in ("bc", "ewc", "kl"):
         work_dir = tmp_path / name
-        reference = run_minigrid(config, 0, method(name), work_dir=work_dir)
+        reference = run_minigrid(config, 0, make_method(name), work_dir=work_dir)
         assert sorted(int(p.name) for p in (work_dir / "checkpoints").iterdir()) == [0, 256]
-        resumed = run_minigrid(config, 0, method(name), work_dir=work_dir)  # from 256
+        resumed = run_minigrid(config, 0, make_method(name), work_dir=work_dir)  # from 256
         pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
     metrics = reference.metrics
     assert list(metrics["step"]) == [0, 256, 512]
@@ -123,8 +125,8 @@ def test_a_run_probes_every_room_and_resumes_to_the_same_numbers(tmp_path: Path,
     assert (metrics["success"] == metrics["room0"]).all()
     np.testing.assert_allclose(metrics["far"], metrics[["room2", "room3"]].mean(axis=1))
     assert {"room3_pretrained", "room3_max_drop", "far_max_drop"} <= set(reference.summary)
-    finetune = run_minigrid(config, 0, method("finetune")).metrics
-    scratch = run_minigrid(config, 0, method("scratch")).metrics
+    finetune = run_minigrid(config, 0, make_method("finetune")).metrics
+    scratch = run_minigrid(config, 0, make_method("scratch")).metrics
     assert finetune["kl_prior"].iloc[0] == 0 and scratch["kl_prior"].iloc[0] > 0
     cache = config.pretrain(0).parent
     assert len([p for p in cache.iterdir() if p.name.startswith("minigrid-")]) == 1

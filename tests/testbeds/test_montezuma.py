@@ -94,14 +94,16 @@ def test_bad_configs_are_refused_in_one_line() -> None:
         MontezumaConfig(**{**TINY, "probe_states": 64})
 
 
-def test_a_run_probes_both_rooms_and_resumes_to_the_same_numbers(tmp_path: Path, method) -> None:
+def test_a_run_probes_both_rooms_and_resumes_to_the_same_numbers(
+    tmp_path: Path, make_method
+) -> None:
     """RND-PPO's state (its statistics, the intrinsic return) is in the checkpoint: a run
     continued from its last one ends with the uninterrupted run's metrics."""
     config = MontezumaConfig(**TINY)
     work_dir = tmp_path / "kl"
-    reference = run_montezuma(config, 0, method("kl"), work_dir=work_dir)
+    reference = run_montezuma(config, 0, make_method("kl"), work_dir=work_dir)
     assert sorted(int(p.name) for p in (work_dir / "checkpoints").iterdir()) == [0, 128]
-    resumed = run_montezuma(config, 0, method("kl"), work_dir=work_dir)  # from 128
+    resumed = run_montezuma(config, 0, make_method("kl"), work_dir=work_dir)  # from 128
     pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
     metrics = reference.metrics
     assert list(metrics["step"]) == [0, 128, 256]
