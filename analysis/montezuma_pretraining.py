@@ -14,12 +14,11 @@ from pathlib import Path
 
 import pandas as pd
 import torch
-from stable_baselines3.common.logger import Logger
 
-from forgetting_bench import registry
 from forgetting_bench.agents.families import RND_FAMILY
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_text
+from forgetting_bench.testbeds import discrete
 from forgetting_bench.testbeds.montezuma.run import ROOMS, MontezumaConfig
 
 
@@ -32,15 +31,13 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     config = MontezumaConfig(pretrain_steps=args.steps)
-    finetune = registry.methods["finetune"].configure("finetune", {})
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for seed in map(int, args.seeds.split(",")):
         torch.manual_seed(seed)
-        settings = config.settings(finetune, seed)
-        settings["seed"] = derive_seed(seed, "montezuma/pretrain") % 2**32
-        model = RND_FAMILY.new("CnnPolicy", config.training_env(ROOMS[1]), **settings)
-        model.set_logger(Logger(None, []))
+        model = discrete.fresh_agent(
+            config, seed, "CnnPolicy", config.training_env(ROOMS[1]), "pretrain"
+        )
         for step in range(0, args.steps + 1, args.every):
             if step:
                 episodes = derive_seed(seed, "analysis/montezuma-pretraining", step)

@@ -229,6 +229,17 @@ def seeded_starts(
     return ((env, env.reset(seed=derive_seed(seed, purpose, i))[0]) for i in range(n))
 
 
+def fresh_agent(config: DiscreteConfig, seed: int, policy: str, env: VecEnv, purpose: str) -> Any:
+    """A new agent of ``config.family`` (``policy``: SB3's name) on ``env`` with the settings
+    fine-tuning has, seeded from ``(seed, "<testbed>/<purpose>")``, logging nowhere: what a
+    π_pre is made from."""
+    settings = config.settings(registry.methods["finetune"].configure("finetune", {}), seed)
+    settings["seed"] = derive_seed(seed, f"{config.testbed}/{purpose}") % 2**32
+    model = config.family.new(policy, env, **settings)
+    model.set_logger(Logger(None, []))
+    return model
+
+
 def pretrain_rl(
     config: DiscreteConfig,
     seed: int,
@@ -245,10 +256,7 @@ def pretrain_rl(
     sampled actions; ``summary.json`` has each part's success and the key's ``inputs``."""
     start = time.perf_counter()
     testbed = config.testbed
-    settings = config.settings(registry.methods["finetune"].configure("finetune", {}), seed)
-    settings["seed"] = derive_seed(seed, f"{testbed}/pretrain") % 2**32
-    model = config.family.new(policy, env, **settings)
-    model.set_logger(Logger(None, []))
+    model = fresh_agent(config, seed, policy, env, "pretrain")
     steps = config.pretrain_steps  # type: ignore[attr-defined]
     if steps:
         config.family.learn(model, steps, derive_seed(seed, f"{testbed}/pretrain-episodes"), True)
@@ -297,8 +305,9 @@ def sampled_actions(model: Any, observations: np.ndarray, seed: int) -> np.ndarr
     return (draws > cumulative).sum(axis=1).astype(np.int64)
 
 
-def check(config: DiscreteConfig, method: MethodConfig, testbed: str) -> None:
+def check(config: DiscreteConfig, method: MethodConfig) -> None:
     """Refuse, when the matrix is read, a method a discrete cell cannot run."""
+    testbed = config.testbed
     require(
         not method.from_play,
         f"method {method.name!r} learns from play data, which testbed {testbed!r} has none of",

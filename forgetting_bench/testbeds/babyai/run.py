@@ -23,10 +23,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from stable_baselines3.common.logger import Logger
 
-from forgetting_bench import registry
-from forgetting_bench.agents.families import PPO_FAMILY
 from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.result import RunResult
@@ -109,12 +106,7 @@ def _clone(config: BabyAIConfig, seed: int, inputs: dict[str, Any], out: Path) -
     start = time.perf_counter()
     seeds = [derive_seed(seed, "babyai/clone-episode", i) for i in range(config.clone_episodes)]
     observations, actions = bot_data(config.make_env(), seeds)
-    settings = config.settings(registry.methods["finetune"].configure("finetune", {}), seed)
-    model = PPO_FAMILY.new(
-        "MlpPolicy", config.training_env(),
-        **{**settings, "seed": derive_seed(seed, "babyai/clone") % 2**32},
-    )  # fmt: skip
-    model.set_logger(Logger(None, []))
+    model = discrete.fresh_agent(config, seed, "MlpPolicy", config.training_env(), "clone")
     loss = behavioural_cloning(
         model.policy, observations, actions, config.clone_epochs, derive_seed(seed, "babyai/bc")
     )
@@ -153,7 +145,7 @@ def behavioural_cloning(
 
 
 def check(config: BabyAIConfig, method: MethodConfig) -> None:
-    discrete.check(config, method, "babyai")
+    discrete.check(config, method)
 
 
 def resolved(config: BabyAIConfig) -> dict[str, Any]:

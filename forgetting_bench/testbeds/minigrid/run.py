@@ -122,7 +122,7 @@ def _pretrain(config: MiniGridConfig, seed: int, inputs: dict[str, Any], out: Pa
 
 
 def check(config: MiniGridConfig, method: MethodConfig) -> None:
-    discrete.check(config, method, "minigrid")
+    discrete.check(config, method)
 
 
 def resolved(config: MiniGridConfig) -> dict[str, Any]:

@@ -71,6 +71,8 @@ class MontezumaRooms(gym.Wrapper):
         self.start_room, self.noop_max = start_room, noop_max
         self.end_on_success, self.end_on_life_loss = end_on_success, end_on_life_loss
         self.ale = env.unwrapped.ale  # type: ignore[attr-defined]
+        came_from = [ENTRY[start_room][0]] if start_room in ENTRY else []
+        self.known = {start_room, *came_from}  # rooms whose reaching is no success
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -87,10 +89,8 @@ class MontezumaRooms(gym.Wrapper):
             for _ in range(int(self.np_random.integers(0, self.noop_max + 1)) * 4):
                 obs, _, _, _, info = self.env.step(0)  # NOOP: the lasers' phase
         self.lives, self.solved = self.ale.lives(), False
-        came_from = [ENTRY[self.start_room][0]] if self.start_room in ENTRY else []
-        self.known = {self.start_room, *came_from}  # rooms whose reaching is no success
         self.previous = self.room
-        return obs, self._info(info)
+        return obs, self._info(info, self.previous)
 
     @property
     def room(self) -> int:
@@ -109,10 +109,10 @@ class MontezumaRooms(gym.Wrapper):
         terminated = bool(
             terminated or (self.end_on_success and self.solved) or (self.end_on_life_loss and died)
         )
-        return obs, reward, terminated, truncated, self._info(info)
+        return obs, reward, terminated, truncated, self._info(info, room)
 
-    def _info(self, info: dict[str, Any]) -> dict[str, Any]:
-        return {**info, "room": self.room, "success": self.solved}
+    def _info(self, info: dict[str, Any], room: int) -> dict[str, Any]:
+        return {**info, "room": room, "success": self.solved}
 
 
 def make_montezuma(

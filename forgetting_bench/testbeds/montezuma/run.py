@@ -154,7 +154,7 @@ def _pretrain(config: MontezumaConfig, seed: int, inputs: dict[str, Any], out: P
 
 
 def check(config: MontezumaConfig, method: MethodConfig) -> None:
-    discrete.check(config, method, "montezuma")
+    discrete.check(config, method)
 
 
 def resolved(config: MontezumaConfig) -> dict[str, Any]:
