@@ -355,6 +355,18 @@ def _backend(args: argparse.Namespace) -> Any:
     return None
 
 
+def _check_installed(testbeds: set[str]) -> None:
+    """Refuse, before anything is written, to run a testbed whose modules are not installed."""
+    from forgetting_bench import registry
+
+    for name in sorted(testbeds):
+        for module, extra in registry.testbeds[name].missing().items():
+            raise ConfigError(
+                f"testbed {name!r} needs {module!r}, which is not installed here; install the "
+                f"project with its extra {extra!r} (pip install -e '.[{extra}]'; see the README)"
+            )
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from forgetting_bench.experiment.executor import run_cells
     from forgetting_bench.experiment.matrix import load_matrix
@@ -381,6 +393,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"{_cell_state(RunDirectory(args.out, cell.run_id)):9s}{cell.run_id}")
         print(f"{len(cells)} cells in {label}", file=sys.stderr)
         return 0
+    _check_installed({cell.testbed for cell in cells})
     backend = _backend(args)  # before writing anything: it may refuse (no Ray, no Slurm)
     try:
         args.out.mkdir(parents=True, exist_ok=True)

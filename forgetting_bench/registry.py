@@ -208,6 +208,7 @@ testbeds: Registry[Any] = Registry(
         "minigrid": "forgetting_bench.testbeds.minigrid.testbed:TESTBED",
         "babyai": "forgetting_bench.testbeds.babyai.testbed:TESTBED",
         "montezuma": "forgetting_bench.testbeds.montezuma.testbed:TESTBED",
+        "nethack": "forgetting_bench.testbeds.nethack.testbed:TESTBED",
     },
 )
 """Testbeds (:class:`~forgetting_bench.testbeds.Testbed`)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -100,7 +101,7 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
         (
             ["run", "nope", "--out", "{out}"],
             "unknown matrix 'nope'; known: babyai, bc-memory, main, minigrid, montezuma, "
-            "network-size, "
+            "nethack, network-size, "
             "other-sequences, ppo, prefix, ptgm, ptgm-ablations, reset-last-layer, toy, vpt, "
             "vpt-ppo",
         ),
@@ -160,6 +161,19 @@ def test_bad_cell_in_a_matrix_file_names_the_experiment(
     code, _, err = run(capsys, "run", str(matrix), "--out", str(tmp_path / "out"))
     assert code == 2 and "experiment 'neg'" in err and "finetune_episodes" in err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("nle") is not None, reason="NLE is installed here")
+def test_a_testbed_whose_extra_is_missing_is_refused_before_anything_is_written(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """Without NLE the NetHack matrix is still read and listed, but not run."""
+    code, out, _ = run(capsys, "run", "nethack", "--out", str(tmp_path / "out"), "--dry-run")
+    assert code == 0 and "todo" in out
+    code, _, err = run(capsys, "run", "nethack", "--out", str(tmp_path / "out"))
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "testbed 'nethack' needs 'nle', which is not installed here" in err
+    assert "pip install -e '.[nethack]'" in err and not (tmp_path / "out").exists()
 
 
 def test_dry_run_lists_cells_and_writes_nothing(

@@ -8,6 +8,7 @@ report section, registered in :data:`forgetting_bench.registry.testbeds`.
 ``minigrid/``   MiniGrid multi-room state coverage (FPC's Montezuma setting at CPU scale, PPO)
 ``babyai/``     BabyAI imperfect cloning (FPC's NetHack setting at CPU scale: the bot's clone, PPO)
 ``montezuma/``  Montezuma's Revenge state coverage (FPC's: from Room 7, then Room 1; PPO with RND)
+``nethack/``    NetHack imperfect cloning (FPC's: a clone of NLD-layout games, PPO, per-level saves)
 ``discrete.py`` what the discrete testbeds share: the PPO cell measured per part (room, stage)
 ``stitched.py`` :class:`~forgetting_bench.testbeds.stitched.StitchedEnv`, which stitches stages
 ==============  ===========================================================================
@@ -15,15 +16,17 @@ report section, registered in :data:`forgetting_bench.registry.testbeds`.
 Importing this package registers the gymnasium ids (by entry-point strings, importing no env):
 ``forgetting_bench/AppleRetrieval-v0``, ``forgetting_bench/MultiRoomCoverage-v0`` and
 ``forgetting_bench/UnlockPickupStages-v0`` (which need the ``minigrid`` extra),
-``forgetting_bench/MontezumaRooms-v0`` (the ``atari`` extra), and
+``forgetting_bench/MontezumaRooms-v0`` (the ``atari`` extra), ``forgetting_bench/NetHackLevels-v0``
+(the ``nethack`` extra), and
 ``forgetting_bench/RoboticSequence-<name>-v<version>`` for every shipped sequence (the id's
 version is the sequence file's, bumped whenever the env's behaviour changes).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+import importlib.util
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -61,9 +64,17 @@ class Testbed:
     report: Callable[[Results, Path], list[str]] | None = None
     """``(results, report directory) -> the Markdown lines of its section`` (empty without
     cells of it), writing its figures and tables under the report directory."""
+    requires: Mapping[str, str] = field(default_factory=dict)
+    """Modules its runs import that reading its matrices and reports does not: module -> the
+    project's extra that installs it (``{"nle": "nethack"}``)."""
 
     def supports(self, method: str) -> bool:
         return self.methods is None or method in self.methods
+
+    def missing(self) -> dict[str, str]:
+        """The modules of :attr:`requires` not installed here, with their extras."""
+        requires = self.requires.items()
+        return {m: extra for m, extra in requires if importlib.util.find_spec(m) is None}
 
 
 MULTIROOM_ID = "forgetting_bench/MultiRoomCoverage-v0"
@@ -72,6 +83,8 @@ UNLOCK_PICKUP_ID = "forgetting_bench/UnlockPickupStages-v0"
 """The gymnasium id of :class:`~forgetting_bench.testbeds.babyai.env.UnlockPickupStagesEnv`."""
 MONTEZUMA_ID = "forgetting_bench/MontezumaRooms-v0"
 """The gymnasium id of :func:`~forgetting_bench.testbeds.montezuma.env.make_montezuma`."""
+NETHACK_ID = "forgetting_bench/NetHackLevels-v0"
+"""The gymnasium id of :class:`~forgetting_bench.testbeds.nethack.env.NetHackLevels`."""
 
 
 def robotic_sequence_id(name: str) -> str:
@@ -86,6 +99,7 @@ def _register_envs() -> None:
         MULTIROOM_ID: ("forgetting_bench.testbeds.minigrid.env:MultiRoomCoverageEnv", {}),
         UNLOCK_PICKUP_ID: ("forgetting_bench.testbeds.babyai.env:UnlockPickupStagesEnv", {}),
         MONTEZUMA_ID: ("forgetting_bench.testbeds.montezuma.env:make_montezuma", {}),
+        NETHACK_ID: ("forgetting_bench.testbeds.nethack.env:NetHackLevels", {}),
     }
     for name in shipped_sequences():
         ids[robotic_sequence_id(name)] = (

@@ -80,6 +80,9 @@ PACKAGES = ("gymnasium", "numpy", "stable-baselines3", "torch")
 """The distributions whose versions shape every artefact's numbers (in its key; with the
 testbed's :attr:`~DiscreteConfig.packages`)."""
 
+BC_BATCH = 64
+"""Behavioural cloning's minibatch (:func:`behavioural_cloning`)."""
+
 ARTEFACT_FILES = ("model.zip", "states.npz", "summary.json")
 """What a pre-trained artefact holds; ``summary.json`` has ``parts``: π_pre's success per part."""
 
@@ -303,6 +306,29 @@ def sampled_actions(model: Any, observations: np.ndarray, seed: int) -> np.ndarr
     cumulative = probabilities.cumsum(axis=1)
     draws = rng.random((len(observations), 1)) * cumulative[:, -1:]
     return (draws > cumulative).sum(axis=1).astype(np.int64)
+
+
+def behavioural_cloning(
+    policy, observations: np.ndarray, actions: np.ndarray, epochs: int, seed: int
+) -> float:
+    """Fit an SB3 categorical policy to ``actions`` at ``observations`` by negative
+    log-likelihood (Adam, lr 1e-3, minibatches of :data:`BC_BATCH`, reshuffled every epoch from
+    ``seed``); the last epoch's mean loss (nats)."""
+    obs, target = torch.as_tensor(observations), torch.as_tensor(actions)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    generator = torch.Generator().manual_seed(seed % 2**63)
+    mean = float("nan")
+    for _ in range(epochs):
+        order, losses = torch.randperm(len(obs), generator=generator), []
+        for i in range(0, len(obs), BC_BATCH):
+            batch = order[i : i + BC_BATCH]
+            loss = -policy.get_distribution(obs[batch]).log_prob(target[batch]).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+        mean = float(np.mean(losses))
+    return mean
 
 
 def check(config: DiscreteConfig, method: MethodConfig) -> None:

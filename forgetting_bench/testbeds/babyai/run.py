@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-import torch
 
 from forgetting_bench.config import require, require_positive
 from forgetting_bench.methods import MethodConfig
@@ -40,9 +39,6 @@ CLONE_FIELDS = ("layout_seed", "max_steps", "width", "depth", "n_envs", "n_steps
                 "clone_episodes", "clone_epochs", "eval_episodes")  # fmt: skip
 """The config fields that shape the clone's artefact (its key)."""
 
-BATCH = 64
-"""BC's minibatch."""
-
 SCRATCH_IGNORES = frozenset({"clone_episodes", "clone_epochs", "probe_states"})
 """The parameters a ``scratch`` run's success does not depend on."""
 
@@ -58,7 +54,7 @@ class BabyAIConfig(discrete.DiscreteConfig):
     clone_episodes: int = 5
     """The cloning budget: bot episodes BC learns from (5: about 100 states)."""
     clone_epochs: int = 200
-    """Passes of BC over them (Adam, lr 1e-3, minibatches of 64)."""
+    """Passes of BC over them (:func:`~.discrete.behavioural_cloning`)."""
 
     testbed: ClassVar[str] = "babyai"
     prefix: ClassVar[str] = "stage"
@@ -107,7 +103,7 @@ def _clone(config: BabyAIConfig, seed: int, inputs: dict[str, Any], out: Path) -
     seeds = [derive_seed(seed, "babyai/clone-episode", i) for i in range(config.clone_episodes)]
     observations, actions = bot_data(config.make_env(), seeds)
     model = discrete.fresh_agent(config, seed, "MlpPolicy", config.training_env(), "clone")
-    loss = behavioural_cloning(
+    loss = discrete.behavioural_cloning(
         model.policy, observations, actions, config.clone_epochs, derive_seed(seed, "babyai/bc")
     )
     model.save(out / "model.zip")
@@ -119,29 +115,6 @@ def _clone(config: BabyAIConfig, seed: int, inputs: dict[str, Any], out: Path) -
         "wall_seconds": round(time.perf_counter() - start, 1),
         "key": content_key(inputs), "key_inputs": inputs,
     })  # fmt: skip
-
-
-def behavioural_cloning(
-    policy, observations: np.ndarray, actions: np.ndarray, epochs: int, seed: int
-) -> float:
-    """Fit an SB3 categorical policy to ``actions`` at ``observations`` by negative
-    log-likelihood (Adam, lr 1e-3, minibatches of :data:`BATCH`, reshuffled every epoch from
-    ``seed``); the last epoch's mean loss (nats)."""
-    obs, target = torch.as_tensor(observations), torch.as_tensor(actions)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
-    generator = torch.Generator().manual_seed(seed % 2**63)
-    mean = float("nan")
-    for _ in range(epochs):
-        order, losses = torch.randperm(len(obs), generator=generator), []
-        for i in range(0, len(obs), BATCH):
-            batch = order[i : i + BATCH]
-            loss = -policy.get_distribution(obs[batch]).log_prob(target[batch]).mean()
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            losses.append(loss.item())
-        mean = float(np.mean(losses))
-    return mean
 
 
 def check(config: BabyAIConfig, method: MethodConfig) -> None:

@@ -1,0 +1,1 @@
+"""NetHack imperfect cloning (FPC\x27s NetHack setting): a testbed of the matrix runner."""

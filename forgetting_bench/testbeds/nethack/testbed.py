@@ -1,0 +1,36 @@
+"""NetHack's imperfect-cloning setting as a testbed of the matrix runner."""
+
+from __future__ import annotations
+
+from forgetting_bench.testbeds import Testbed
+from forgetting_bench.testbeds.discrete_report import Section
+from forgetting_bench.testbeds.nethack.run import (
+    SCRATCH_IGNORES,
+    NetHackConfig,
+    check,
+    resolved,
+    run_nethack,
+)
+
+section = Section(
+    "nethack",
+    NetHackConfig,
+    "## NetHack imperfect cloning (FPC's NetHack setting, SPEC §1.4)",
+    "PPO fine-tuning, on the game's score from a new game, of a clone of an expert's games "
+    "(NLD layout: the descending bot's); each dungeon level evaluated from the games the bot "
+    "saved on arriving there, by descending from it.",
+    SCRATCH_IGNORES,
+    part="level",
+)
+
+TESTBED = Testbed(
+    "NetHack imperfect cloning (FPC's): PPO fine-tuning of a clone of NLD-layout games, each "
+    "dungeon level evaluated from saved games",
+    NetHackConfig,
+    run_nethack,
+    resumable=True,
+    resolve=resolved,
+    check=check,
+    report=section,
+    requires={"nle": "nethack"},
+)
