@@ -46,7 +46,8 @@ TINY = dict(
 )  # fmt: skip
 
 CROP_START = 2 * ROWS * COLUMNS
-STATUS_START = CROP_START + 2 * CROP * CROP
+PREVIOUS_START = CROP_START + 2 * CROP * CROP  # the previous step's crop
+STATUS_START = PREVIOUS_START + 2 * CROP * CROP
 
 
 def _bot_game(env: NetHackLevels, seed: int, steps: int) -> tuple[list, list, dict]:
@@ -90,13 +91,24 @@ def test_the_observation_crops_around_the_cursor_and_pads_at_the_edges() -> None
     chars[1, 0], colours[1, 0] = ord("@"), 7  # the map's top-left cell
     line = b"Dlvl:3 $:12 HP:-1(15) T:4321"
     chars[23, : len(line)] = np.frombuffer(line, np.uint8)
-    obs = encode(chars, colours, np.array([1, 0]))
+    obs = encode(chars, colours, np.array([1, 0]))  # a frame: no previous crop
     crop = obs[CROP_START : CROP_START + CROP * CROP].reshape(CROP, CROP)
     half = CROP // 2
     assert crop[half, half] == ord("@") and (crop[:half] == 0).all() and (crop[:, :half] == 0).all()
-    status = dict(zip(STATUS, obs[STATUS_START:], strict=True))
+    status = dict(zip(STATUS, obs[PREVIOUS_START:], strict=True))
     assert (status["depth"], status["gold"], status["hit_points"], status["max_hit_points"],
             status["time"], status["strength"]) == (3, 12, -1, 15, 4321, 0)  # fmt: skip
+
+
+def test_the_observation_holds_the_previous_step_s_crop() -> None:
+    """The terminal shows ``@`` on the stairs: the crop of the step before shows them."""
+    env = NetHackLevels()
+    observations, _, _ = _bot_game(env, 0, 50)
+    crops = [o[CROP_START:PREVIOUS_START] for o in observations]
+    previous = [o[PREVIOUS_START:STATUS_START] for o in observations]
+    assert np.array_equal(previous[0], crops[0])  # at the start: the start's own
+    assert all(np.array_equal(p, c) for p, c in zip(previous[1:], crops[:-1], strict=True))
+    assert any(not np.array_equal(p, c) for p, c in zip(previous, crops, strict=True))
 
 
 def test_a_saved_game_is_restored_by_replay_to_the_same_game() -> None:
@@ -161,6 +173,7 @@ def test_the_encoder_reads_map_crop_and_status() -> None:
     features = encoder(torch_obs)
     assert features.shape == (2, 24) and torch.isfinite(features).all()
     for start, end in ((0, ROWS * COLUMNS), (CROP_START, CROP_START + CROP * CROP),
+                       (PREVIOUS_START, PREVIOUS_START + CROP * CROP),
                        (STATUS_START, OBSERVATION_SIZE)):  # fmt: skip
         changed = torch_obs.clone()
         changed[:, start:end] = changed[:, start:end].flip(1)

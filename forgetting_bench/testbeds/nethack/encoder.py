@@ -2,9 +2,10 @@
 baseline's three inputs, Küttler et al. 2020, made of the terminal: :mod:`.observation`), at a
 CPU's size.
 
-Each cell of the map and of the crop is embedded (its character, 256 values, in 16 dimensions;
-its colour, 32 values, in 4) and read by two 3 × 3 convolutions, with stride 2 on the map and
-stride 1 on the crop; the status is scaled (:data:`STATUS_SCALE`; gold and time by log(1 + x))
+Each cell of the map and of the crops is embedded (its character, 256 values, in 16
+dimensions; its colour, 32 values, in 4) and read by two 3 × 3 convolutions, with stride 2 on
+the map and stride 1 on the crop (the current and the previous step's as one image of twice
+the channels); the status is scaled (:data:`STATUS_SCALE`; gold and time by log(1 + x))
 and read by a layer of 32. The three are concatenated and mapped to ``features_dim`` (ELU
 throughout). SB3 policies take it as ``features_extractor_class`` (:meth:`policy_kwargs`).
 """
@@ -16,7 +17,14 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-from forgetting_bench.testbeds.nethack.observation import COLUMNS, CROP, ROWS, STATUS
+from forgetting_bench.testbeds.nethack.observation import (
+    COLUMNS,
+    CROP,
+    CROP_SIZE,
+    MAP_SIZE,
+    ROWS,
+    STATUS,
+)
 
 STATUS_SCALE = {"strength": 25, "dexterity": 25, "constitution": 25, "intelligence": 25,
                 "wisdom": 25, "charisma": 25, "depth": 10, "gold": 10, "hit_points": 50,
@@ -38,7 +46,7 @@ class NetHackEncoder(BaseFeaturesExtractor):
             nn.Conv2d(16, 16, 3, stride=2, padding=1), nn.ELU(), nn.Flatten(),
         )  # fmt: skip
         self.crop = nn.Sequential(
-            nn.Conv2d(20, 16, 3, padding=1), nn.ELU(),
+            nn.Conv2d(40, 16, 3, padding=1), nn.ELU(),
             nn.Conv2d(16, 16, 3, padding=1), nn.ELU(), nn.Flatten(),
         )  # fmt: skip
         self.status = nn.Sequential(nn.Linear(len(STATUS), 32), nn.ELU())
@@ -50,11 +58,13 @@ class NetHackEncoder(BaseFeaturesExtractor):
         self.register_buffer("log", torch.tensor([name in _LOG for name in STATUS]))
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        n, cells, crop = len(observations), ROWS * COLUMNS, CROP * CROP
-        sizes = (cells, cells, crop, crop, len(STATUS))
-        chars, colours, crop_chars, crop_colours, status = observations.split(sizes, dim=1)
+        n = len(observations)
+        sizes = (MAP_SIZE, MAP_SIZE, CROP_SIZE, CROP_SIZE, CROP_SIZE, CROP_SIZE, len(STATUS))
+        chars, colours, *crops, status = observations.split(sizes, dim=1)
         grid = self._cells(chars, colours).reshape(n, ROWS, COLUMNS, 20)
-        window = self._cells(crop_chars, crop_colours).reshape(n, CROP, CROP, 20)
+        window = torch.cat(
+            [self._cells(*crops[:2]), self._cells(*crops[2:])], dim=-1
+        ).reshape(n, CROP, CROP, 40)
         status = torch.where(self.log, torch.log1p(status.clamp(min=0)), status) / self.scale
         return self.head(torch.cat([
             self.map(grid.permute(0, 3, 1, 2)), self.crop(window.permute(0, 3, 1, 2)),

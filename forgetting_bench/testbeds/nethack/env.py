@@ -9,7 +9,8 @@ the terminal alone (:func:`.observation.encode`), online as in a dataset (:mod:`
 
 - the map: the terminal's rows 1–21 (characters and colours, 21 × 80 each);
 - the crop: the 9 × 9 cells of the map around the cursor, where the game puts it on the agent
-  (FPC's and NLE's baselines' "glyph crop", made of characters);
+  (FPC's and NLE's baselines' "glyph crop", made of characters), and the previous step's
+  (the terminal hides what the agent stands on: :mod:`.observation`);
 - the status: the two bottom lines parsed (:func:`.observation.status`) into NLE's
   ``blstats``' main fields, read as a player reads them.
 
@@ -46,7 +47,7 @@ import numpy as np
 from nle import nethack
 from nle.env.tasks import TASK_ACTIONS, NetHackScore
 
-from forgetting_bench.testbeds.nethack.observation import encode, observation_space
+from forgetting_bench.testbeds.nethack.observation import encode, observation_space, observe
 
 ACTIONS = tuple(int(a) for a in TASK_ACTIONS)
 """The keys of the 23 actions, in NetHackScore's order (the action is an index into it)."""
@@ -95,6 +96,7 @@ class NetHackLevels(gym.Env):
         self.game = SavedGame((0, 0, 0))
         self._played: list[int] = []
         self.start_level = 1
+        self._frame = np.zeros(0, np.float32)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -110,7 +112,8 @@ class NetHackLevels(gym.Env):
                 raise ValueError(f"a saved game ended while it was replayed: {game.seeds}")
         self.game, self._played = game, []
         self.start_level = self.level
-        return self._observation(), self._info(False)
+        self._frame = self._encode()
+        return observe(self._frame, self._frame), self._info(False)
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self.raw, reward, terminated, _, _ = self.nle.step(int(action))
@@ -118,7 +121,9 @@ class NetHackLevels(gym.Env):
         success = not terminated and self.level > self.start_level
         terminated = terminated or (self.probe and success)
         truncated = not terminated and len(self._played) >= self.max_steps
-        return self._observation(), float(reward), terminated, truncated, self._info(success)
+        previous, self._frame = self._frame, self._encode()
+        obs = observe(self._frame, previous)
+        return obs, float(reward), terminated, truncated, self._info(success)
 
     def save(self) -> SavedGame:
         """The game as it is now."""
@@ -137,7 +142,7 @@ class NetHackLevels(gym.Env):
     def close(self) -> None:
         self.nle.close()
 
-    def _observation(self) -> np.ndarray:
+    def _encode(self) -> np.ndarray:
         raw = self.raw
         return encode(raw["tty_chars"], raw["tty_colors"], raw["tty_cursor"])
 

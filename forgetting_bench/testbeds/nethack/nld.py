@@ -8,8 +8,8 @@ it plays (``savedir``), so :func:`index` makes a dataset of any NLE output direc
 testbed's bot's included; NLD-AA itself is indexed by ``nle.dataset.populate_db``'s
 ``add_altorg_directory`` into a database :func:`load` reads the same way.
 
-:func:`load` turns each frame into the observation of :func:`.observation.encode` and its key
-into the action of :data:`.env.ACTIONS` it is. Frames whose key is none of them (a human's other
+:func:`load` turns each frame into the observation of :func:`.observation.observe` (after the
+game's frame kept before it) and its key into the action of :data:`.env.ACTIONS` it is. Frames whose key is none of them (a human's other
 commands; the space and escape NLE presses itself past ``--More--`` and questions, which the
 agent never sees), and frames where the game asks a yes/no question (``[yn]``, ``[ynq]``:
 its ``y`` is an answer, not a move), are dropped and counted.
@@ -26,7 +26,7 @@ import nle.dataset as nld
 import numpy as np
 
 from forgetting_bench.testbeds.nethack.env import ACTIONS
-from forgetting_bench.testbeds.nethack.observation import OBSERVATION_SIZE, encode
+from forgetting_bench.testbeds.nethack.observation import OBSERVATION_SIZE, encode, observe
 
 SEQUENCE = 256
 """Frames read per batch."""
@@ -66,6 +66,7 @@ def load(database: Path, name: str, games: int | None = None) -> Trajectories:
         gameids=ids[:games],
     )  # fmt: skip
     observations, actions, games, dropped = [], [], [], 0
+    previous: dict[int, np.ndarray] = {}  # each game's last frame kept
     for batch in dataset:
         ids, keys = batch["gameids"][0], batch["keypresses"][0]
         for t in np.flatnonzero(ids):  # id 0: padding after the last game
@@ -73,12 +74,13 @@ def load(database: Path, name: str, games: int | None = None) -> Trajectories:
             if action < 0 or b"[yn" in bytes(batch["tty_chars"][0, t, 0]):
                 dropped += 1
                 continue
-            observations.append(
-                encode(batch["tty_chars"][0, t], batch["tty_colors"][0, t],
-                       batch["tty_cursor"][0, t])
-            )  # fmt: skip
+            game = int(ids[t])
+            frame = encode(batch["tty_chars"][0, t], batch["tty_colors"][0, t],
+                           batch["tty_cursor"][0, t])  # fmt: skip
+            observations.append(observe(frame, previous.get(game, frame)))
+            previous[game] = frame
             actions.append(action)
-            games.append(ids[t])
+            games.append(game)
     return Trajectories(
         np.asarray(observations, np.float32).reshape(-1, OBSERVATION_SIZE),
         np.asarray(actions, np.int64), np.asarray(games, np.int64), dropped,

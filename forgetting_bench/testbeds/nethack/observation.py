@@ -1,6 +1,12 @@
 """What the NetHack agent observes, made of the terminal alone (:mod:`.env` says why): the map,
-the crop around the cursor, and the status lines parsed; no NLE needed (the config and the
-encoder read the layout without the ``nethack`` extra)."""
+the crop around the cursor, the previous step's crop, and the status lines parsed; no NLE
+needed (the config and the encoder read the layout without the ``nethack`` extra).
+
+The previous step's crop is there because the terminal hides what the agent stands on: on the
+down stairs it shows ``@``, not ``>``. With the crop of the step before, a policy sees the
+stairs it has just stepped onto (as NLE's baselines do with their recurrent core); without it,
+a clone of the bot, which descends as soon as it arrives on the stairs, could not tell when to.
+"""
 
 from __future__ import annotations
 
@@ -20,15 +26,23 @@ STATUS = ("strength", "dexterity", "constitution", "intelligence", "wisdom", "ch
           "armour_class", "experience_level", "time", "hungry", "weak")  # fmt: skip
 """The status features, as the bottom lines show them (``hungry``, ``weak``: 0 or 1)."""
 
-OBSERVATION_SIZE = 2 * ROWS * COLUMNS + 2 * CROP * CROP + len(STATUS)
-"""The observation's length: map characters and colours, crop characters and colours,
-status."""
+MAP_SIZE, CROP_SIZE = ROWS * COLUMNS, CROP * CROP
+
+FRAME_SIZE = 2 * MAP_SIZE + 2 * CROP_SIZE + len(STATUS)
+"""One terminal's encoding (:func:`encode`): map characters and colours, crop characters and
+colours, status."""
+
+OBSERVATION_SIZE = FRAME_SIZE + 2 * CROP_SIZE
+"""The observation's length (:func:`observe`): map characters and colours, crop characters and
+colours, the previous step's crop characters and colours, status."""
+
+_CROP_END = 2 * MAP_SIZE + 2 * CROP_SIZE
 
 
 def observation_space() -> gym.spaces.Box:
     """The observations' space: a cell's character (0–255) and colour (0–31, NLE's), the
     status' values as NetHack keeps them (32-bit integers)."""
-    cells = 2 * ROWS * COLUMNS + 2 * CROP * CROP
+    cells = OBSERVATION_SIZE - len(STATUS)
     low = np.concatenate([np.zeros(cells), np.full(len(STATUS), -(2.0**31))])
     high = np.concatenate([np.full(cells, 255.0), np.full(len(STATUS), 2.0**31)])
     return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
@@ -59,7 +73,7 @@ def status(tty_chars: np.ndarray) -> np.ndarray:
 
 
 def encode(tty_chars: np.ndarray, tty_colors: np.ndarray, tty_cursor: np.ndarray) -> np.ndarray:
-    """The observation (module docstring) of one terminal: ``tty_chars`` and ``tty_colors``
+    """The frame (:data:`FRAME_SIZE`) of one terminal: ``tty_chars`` and ``tty_colors``
     (24 × 80), ``tty_cursor`` (row, column)."""
     chars = tty_chars[1 : 1 + ROWS].astype(np.float32)
     colours = tty_colors[1 : 1 + ROWS].astype(np.float32)
@@ -73,3 +87,10 @@ def encode(tty_chars: np.ndarray, tty_colors: np.ndarray, tty_cursor: np.ndarray
         crops.append(padded[r - half : r + half + 1, c - half : c + half + 1])
     parts = [chars, colours, *crops, status(tty_chars)]
     return np.concatenate([p.ravel() for p in parts]).astype(np.float32)
+
+
+def observe(frame: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """The observation at ``frame`` (:func:`encode`) after ``previous``, the frame of the step
+    before (at an episode's start: ``frame`` itself)."""
+    crop = slice(2 * MAP_SIZE, _CROP_END)
+    return np.concatenate([frame[:_CROP_END], previous[crop], frame[_CROP_END:]])

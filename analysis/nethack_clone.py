@@ -1,0 +1,73 @@
+"""The NetHack expert and its clone, level by level (issue 15, part 4): for every seed of
+``--seeds`` it builds (or takes from the cache) the clone of ``NetHackConfig``'s defaults (so a
+matrix of the same settings reuses it) and reads, on each dungeon level's evaluation episodes
+(level 1 from new games; deeper levels from the bot's saves there), the success of the bot and
+of the clone at the fine-tuning cells' evaluation points (the same episodes). Writes
+``OUT/clone.csv`` and ``OUT/clone.md``.
+
+    python analysis/nethack_clone.py [--seeds 0] [--out nethack-clone]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from forgetting_bench.agents.families import PPO_FAMILY
+from forgetting_bench.seeding import derive_seed
+from forgetting_bench.storage import atomic_write_text
+from forgetting_bench.testbeds import discrete
+from forgetting_bench.testbeds.nethack.bot import DescendingBot
+from forgetting_bench.testbeds.nethack.run import NetHackConfig, level_games
+
+
+def bot_success(config: NetHackConfig, seed: int) -> list[float]:
+    """The bot's success on each level's evaluation episodes of ``seed`` (its own random
+    choices drawn from the episode's index)."""
+    env = config.make_env(probe=True)
+    first = discrete.seeded_starts(env, seed, "nethack/level1", config.eval_episodes)
+    restored = [((env, env.reset(options={"game": g})[0]) for g in games)
+                for games in level_games(config, seed)]  # fmt: skip
+    rates = []
+    for episodes in (first, *restored):
+        solved = played = 0
+        for i, (episode_env, _) in enumerate(episodes):
+            bot, done, info = DescendingBot(i), False, {}
+            while not done:
+                _, _, terminated, truncated, info = episode_env.step(bot.act(episode_env.raw))
+                done = terminated or truncated
+            solved, played = solved + bool(info["success"]), played + 1
+        rates.append(solved / played)
+    return rates
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0")
+    parser.add_argument("--out", type=Path, default=Path("nethack-clone"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    config, rows = NetHackConfig(), []
+    for seed in map(int, args.seeds.split(",")):
+        evaluation = derive_seed(seed, "nethack/evaluation")  # the cells' evaluation episodes
+        artefact = config.pretrain(seed)
+        summary = json.loads((artefact / "summary.json").read_text())
+        clone = PPO_FAMILY.load(artefact / "model.zip", config.training_env())
+        for who, rates in (("bot", bot_success(config, evaluation)),
+                           ("clone", config.part_success(clone, evaluation))):  # fmt: skip
+            rows.append({"seed": seed, "player": who, **dict(zip(config.parts, rates, strict=True)),
+                         "bc_loss": summary["bc_loss"] if who == "clone" else None,
+                         "frames": summary["expert_frames"]})  # fmt: skip
+    table = pd.DataFrame(rows)
+    args.out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(args.out / "clone.csv", index=False)
+    atomic_write_text(args.out / "clone.md", table.to_markdown(index=False, floatfmt=".3g") + "\n")
+    print(table.to_markdown(index=False, floatfmt=".3g"))
+
+
+if __name__ == "__main__":
+    main()
