@@ -62,9 +62,9 @@ class NetHackEncoder(BaseFeaturesExtractor):
         sizes = (MAP_SIZE, MAP_SIZE, CROP_SIZE, CROP_SIZE, CROP_SIZE, CROP_SIZE, len(STATUS))
         chars, colours, *crops, status = observations.split(sizes, dim=1)
         grid = self._cells(chars, colours).reshape(n, ROWS, COLUMNS, 20)
-        window = torch.cat(
-            [self._cells(*crops[:2]), self._cells(*crops[2:])], dim=-1
-        ).reshape(n, CROP, CROP, 40)
+        window = torch.cat([self._cells(*crops[:2]), self._cells(*crops[2:])], dim=-1).reshape(
+            n, CROP, CROP, 40
+        )
         status = torch.where(self.log, torch.log1p(status.clamp(min=0)), status) / self.scale
         return self.head(torch.cat([
             self.map(grid.permute(0, 3, 1, 2)), self.crop(window.permute(0, 3, 1, 2)),

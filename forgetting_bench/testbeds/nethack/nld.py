@@ -9,10 +9,11 @@ testbed's bot's included; NLD-AA itself is indexed by ``nle.dataset.populate_db`
 ``add_altorg_directory`` into a database :func:`load` reads the same way.
 
 :func:`load` turns each frame into the observation of :func:`.observation.observe` (after the
-game's frame kept before it) and its key into the action of :data:`.env.ACTIONS` it is. Frames whose key is none of them (a human's other
-commands; the space and escape NLE presses itself past ``--More--`` and questions, which the
-agent never sees), and frames where the game asks a yes/no question (``[yn]``, ``[ynq]``:
-its ``y`` is an answer, not a move), are dropped and counted.
+game's frame kept before it) and its key into the action of :data:`.env.ACTIONS` it is.
+Frames whose key is none of them (a human's other commands; the space and escape NLE presses
+itself past ``--More--`` and questions, which the agent never sees), and frames where the
+game asks a yes/no question (``[yn]``, ``[ynq]``: its ``y`` is an answer, not a move), are
+dropped and counted.
 """
 
 from __future__ import annotations
