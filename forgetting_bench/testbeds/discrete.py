@@ -1,5 +1,6 @@
-"""What the discrete testbeds (``minigrid``, ``babyai``) share: a PPO fine-tuning cell whose task
-is measured in *parts* (rooms, stages), each probed on its own.
+"""What the discrete testbeds (``minigrid``, ``babyai``, ``montezuma``, ``nethack``) share: a PPO
+fine-tuning cell whose task is measured in *parts* (rooms, stages, levels), each probed on its
+own.
 
 A testbed's config subclasses :class:`DiscreteConfig` and says what its parts are
 (:attr:`~DiscreteConfig.parts`, and which are FAR), how π_pre is made (:meth:`pretrain`: a cached

@@ -151,7 +151,10 @@ class NetHackConfig(discrete.DiscreteConfig):
             ((env, env.reset(options={"game": game})[0]) for game in games)
             for games in level_games(self, seed)
         ]
-        return [discrete.success_rate(model, episodes) for episodes in (first, *restored)]
+        try:
+            return [discrete.success_rate(model, episodes) for episodes in (first, *restored)]
+        finally:
+            env.close()
 
 
 @functools.lru_cache(maxsize=4)
@@ -170,6 +173,7 @@ def level_games(config: NetHackConfig, seed: int) -> list[list[SavedGame]]:
         for level, games in saves.items():
             if level in game["arrivals"] and len(games) < n:
                 games.append(game["arrivals"][level])
+    env.close()
     missing = {level: n - len(games) for level, games in saves.items() if len(games) < n}
     require(
         not missing,
