@@ -179,6 +179,11 @@ class _DistParamsCall(nn.Module):
         return as_policy_params(self.dist_params(self.network, obs))
 
 
+FISHER_CHUNK_FLOATS = 2**29
+"""The most floats (2 GiB) of per-example gradients :func:`fisher_diagonal` holds at once: a
+NatureCNN policy of 18 actions (1.6M parameters) at 256 states would need 30 GB."""
+
+
 def fisher_diagonal(
     network: nn.Module,
     observations: Tensor,
@@ -214,8 +219,11 @@ def fisher_diagonal(
         observations: ``(n, obs_dim...)`` the states to average over.
         dist_params: ``(network, obs (B, obs_dim...)) -> PolicyParams`` (or a ``(mean,
             log_std)`` pair), e.g. :func:`sb3_dist_params`.
-        batch_size: states whose per-example gradients are computed at once; memory grows as
-            ``batch_size × 2A × n_params`` floats. Does not change the result.
+        batch_size: the most states whose per-example gradients are computed at once; memory
+            grows as ``batch_size × outputs × n_params`` floats (outputs: 2A, or the
+            categorical's A), so fewer are taken where that would exceed
+            :data:`FISHER_CHUNK_FLOATS`. Does not change the result (but for the order of
+            float sums).
         names: compute only these parameters of ``network`` (default: every parameter that
             requires grad); names of parameters that do not require grad are skipped.
         min_value: lower clip of each per-example Fisher entry.
@@ -268,6 +276,9 @@ def fisher_diagonal(
     # jacrev differentiates with respect to ``params`` even under no_grad; no_grad keeps autograd
     # from also recording a graph into the parameters left out of ``params`` (the heads).
     with torch.no_grad():
+        outputs = scaled_outputs(params, observations[0]).numel()
+        per_state = outputs * sum(param.numel() for param in params.values())
+        batch_size = max(1, min(batch_size, FISHER_CHUNK_FLOATS // per_state))
         for chunk in torch.split(observations, batch_size):
             for name, value in vmap(per_example)(chunk).items():
                 total[name] += value.sum(dim=0)

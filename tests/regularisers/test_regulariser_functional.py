@@ -10,6 +10,7 @@ from stable_baselines3.sac.policies import Actor
 from torch import nn
 from torch.distributions import Categorical, Independent, Normal, kl_divergence
 
+from forgetting_bench.regularisers import functional
 from forgetting_bench.regularisers.functional import (
     CategoricalParams,
     GaussianParams,
@@ -143,6 +144,22 @@ def test_gaussian_fisher_matches_brute_force(mlp: _GaussianMLP, states: torch.Te
             "unused",
         }
     )
+    for name in expected:
+        torch.testing.assert_close(fisher[name], expected[name], rtol=1e-10, atol=1e-14)
+
+
+def test_the_fisher_s_chunks_shrink_to_its_memory_bound(
+    mlp: _GaussianMLP, states: torch.Tensor, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A network too large for ``batch_size`` states at once (a NatureCNN of 18 actions at 256
+    needs 30 GB) is done in smaller chunks, with the same result: here one state at a time."""
+    expected = _brute_force_fisher(mlp, states, var_eps=1e-6, clip=True)
+    monkeypatch.setattr(functional, "FISHER_CHUNK_FLOATS", 1)  # less than one state's
+    seen = []
+    monkeypatch.setattr(functional, "vmap", lambda f: lambda chunk: seen.append(len(chunk)) or
+                        torch.func.vmap(f)(chunk))  # fmt: skip
+    fisher = fisher_diagonal(mlp, states, _mlp_params, batch_size=256)
+    assert seen == [1] * len(states)
     for name in expected:
         torch.testing.assert_close(fisher[name], expected[name], rtol=1e-10, atol=1e-14)
 
