@@ -163,7 +163,10 @@ def test_bad_cell_in_a_matrix_file_names_the_experiment(
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.skipif(importlib.util.find_spec("nle") is not None, reason="NLE is installed here")
+@pytest.mark.skipif(
+    importlib.util.find_spec("nle") is not None,
+    reason="tests the refusal without NLE: it runs in .venv (dev), where NLE is absent",
+)
 def test_a_testbed_whose_extra_is_missing_is_refused_before_anything_is_written(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
