@@ -81,7 +81,11 @@ class EpisodicMemoryBuffer(ReplayBuffer):
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         # SB3's global numpy generator, as upstream sampling uses, so seeding works alike.
         draws = np.random.randint(0, self.size(), size=batch_size)
-        batch_inds = np.where(
+        return self._get_samples(self.slots(draws), env=env)
+
+    def slots(self, draws: np.ndarray) -> np.ndarray:
+        """The buffer slots of ``draws`` in ``[0, size())``: the protected transitions first,
+        then the online ones."""
+        return np.where(
             draws < self.n_protected, draws, draws - self.n_protected + self.protected_size
         )
-        return self._get_samples(batch_inds, env=env)

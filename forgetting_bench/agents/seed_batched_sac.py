@@ -1,0 +1,459 @@
+"""Seed-batched SAC: S independent SAC agents trained as one batched computation.
+
+Every cell of a benchmark is one of several seeds of the same configuration. :class:`SeedBatchedSAC`
+trains S :class:`~forgetting_bench.agents.sac.RegularisedSAC` agents with the CW network (its
+*members*: each with its own weights, optimiser states, entropy coefficient, replay buffer,
+environment, regularisers and random streams) in lockstep: one environment step of every
+member, then one gradient step of every member, whose networks are evaluated and updated as one
+computation (:mod:`~forgetting_bench.agents.seed_networks`: weights stacked on a seed axis,
+batched matrix products).
+
+Independence. Each seed's losses are computed from its own batch through its own weights, and
+the optimised loss is their *sum*: the gradient of seed k's weights is the gradient of seed k's
+loss alone. Adam is elementwise, so one Adam over the stacked weights is S Adams; the entropy
+coefficients are a ``(S, 1)`` vector. Batches, action noise and random warm-up actions come
+from each member's own generators (its replay sampler and noise generator are seeded from the
+member's episode seed at each :meth:`learn`, its warm-up actions from its action space). Seed k
+of a batch is an SAC run of seed k, not the bit-identical one: the unbatched agent draws from
+the process-wide generators, and float sums round in another order.
+
+The update is SB3 2.9's ``SAC.train`` (:mod:`forgetting_bench.agents.sac`, the project's
+regularised copy) for a batch of seeds, step for step: the entropy coefficient's step, the
+critics' on the soft Bellman target (min of the target critics, terminal transitions not
+bootstrapped, timeouts not terminal), then the actor's through the updated critics, then
+Polyak averaging every ``target_update_interval`` gradient steps. One difference that changes no
+number: the actor's loss is differentiated into the actor's weights only (SB3 also fills the
+critics' gradients there, which its next critic step zeroes).
+
+Regularisers. The members' own (started by the method on π_pre as for an unbatched run) give
+their penalties on their seed's slice of the stacked actor or critic, through
+``torch.func.functional_call`` on the member's network: every regulariser of the project, and
+any written for one network, works unchanged; episodic memory is the member's replay buffer,
+whose protected part is sampled as :class:`~forgetting_bench.agents.buffers.EpisodicMemoryBuffer`
+samples it.
+
+Members. :meth:`sync` writes the stacked state (weights, target critics, entropy coefficients,
+Adam moments) back into the members, after which each member evaluates, probes and saves
+(:func:`~forgetting_bench.agents.training_state.save_training_state`) exactly as an unbatched
+agent; a batch is resumed by loading its members and stacking them again. The stacked networks
+live on ``device`` (CUDA when present with ``"auto"``); the members stay where they were built.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.utils import get_device
+from torch import Tensor, nn
+
+from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
+from forgetting_bench.agents.networks import MultiHeadActor
+from forgetting_bench.agents.sac import RegularisedSAC
+from forgetting_bench.agents.seed_networks import SeedActor, SeedCritic, SeedNetwork
+from forgetting_bench.errors import ConfigError
+from forgetting_bench.regularisers.base import Regulariser
+from forgetting_bench.seeding import derive_seed
+
+SHARED = (
+    "batch_size",
+    "gamma",
+    "tau",
+    "target_update_interval",
+    "learning_starts",
+    "gradient_steps",
+)
+"""Hyperparameters the members must share (one batched computation runs them all)."""
+
+
+class SeedBatchedSAC:
+    """S :class:`RegularisedSAC` members (CW networks, one environment each) trained as one.
+
+    :param members: the agents, already set up as their unbatched runs would be (loaded or
+        new, the method started, heads reset); the same architecture and hyperparameters,
+        their own seeds. Their state is taken over now and given back by :meth:`sync`.
+    :param device: where the stacked networks compute (``"auto"``: CUDA when present).
+    """
+
+    def __init__(self, members: Sequence[RegularisedSAC], device: torch.device | str = "cpu"):
+        _check(members)
+        self.members = list(members)
+        self.n_seeds = len(members)
+        self.device = get_device(device)
+        first = members[0]
+        self.batch_size, self.gamma, self.tau = first.batch_size, first.gamma, first.tau
+        self.target_update_interval = first.target_update_interval
+        self.learning_starts = first.learning_starts
+        self.actor = SeedActor([m.actor for m in members]).to(self.device)
+        self.critic = SeedCritic([m.critic for m in members]).to(self.device)
+        self.critic_target = SeedCritic([m.critic_target for m in members]).to(self.device)
+        self.critic_target.requires_grad_(False)
+        for network, own in ((self.actor, "actor"), (self.critic, "critic")):
+            frozen = {n for n, p in getattr(first, own).named_parameters() if not p.requires_grad}
+            for name, param in network.named_parameters():
+                param.requires_grad_(name not in frozen)
+        self.actor_optimizer = _stack_optimizer(
+            [m.actor.optimizer for m in members], first.actor, self.actor
+        )
+        self.critic_optimizer = _stack_optimizer(
+            [m.critic.optimizer for m in members], first.critic, self.critic
+        )
+        self.target_entropy = float(first.target_entropy)
+        self.learns_alpha = first.ent_coef_optimizer is not None
+        if self.learns_alpha:
+            stacked = torch.stack([m.log_ent_coef.detach() for m in members])  # (S, 1)
+            self.log_alpha = nn.Parameter(stacked.to(self.device))
+            self.alpha_optimizer = _stack_optimizer(
+                [m.ent_coef_optimizer for m in members],
+                _Holder(first.log_ent_coef),
+                _Holder(self.log_alpha),
+            )
+        else:
+            fixed = torch.stack([m.ent_coef_tensor.detach().reshape(1) for m in members])
+            self.log_alpha = fixed.log().to(self.device)
+        self._penalty_calls = {
+            target: [_PenaltyCall(m, target) for m in members] for target in ("actor", "critic")
+        }
+        self._noise: list[torch.Generator] = []
+        self._samplers: list[np.random.Generator] = []
+        self._gradient_steps = 0
+        self._logs: dict[str, list[Tensor]] = {}
+
+    # -- learning --------------------------------------------------------------------------
+
+    def learn(self, steps: int, episode_seeds: Sequence[int], first: bool) -> None:
+        """``steps`` environment steps of every member, each from a new episode seeded
+        ``episode_seeds[k]`` (so a batch resumed between two calls equals an uninterrupted
+        one), with one gradient step of all after each step past ``learning_starts``; ``first``
+        starts the members' step counts at 0 (SB3's ``reset_num_timesteps``)."""
+        if len(episode_seeds) != self.n_seeds:
+            raise ValueError(f"{len(episode_seeds)} episode seeds for {self.n_seeds} members")
+        for member, seed in zip(self.members, episode_seeds, strict=True):
+            member.env.seed(seed)
+            member._last_obs = None  # type: ignore[assignment]  # SB3 resets with that seed
+            member._setup_learn(steps, None, reset_num_timesteps=first)
+        self._noise = [
+            torch.Generator(self.device).manual_seed(derive_seed(s, "sac-noise"))
+            for s in episode_seeds
+        ]
+        self._samplers = [
+            np.random.default_rng(derive_seed(s, "sac-replay")) for s in episode_seeds
+        ]
+        for _ in range(steps):
+            self._collect()
+            if self.members[0].num_timesteps > self.learning_starts:
+                self._train()
+        self._record_logs()
+
+    def _collect(self) -> None:
+        """One environment step of every member (SB3's ``collect_rollouts`` of one step)."""
+        obs = torch.as_tensor(
+            np.stack([m._last_obs for m in self.members]), dtype=torch.float32, device=self.device
+        )  # (S, 1, obs_dim)
+        with torch.no_grad():
+            policy_actions = self.actor.sample(obs, self._standard_normal(1))[0].cpu().numpy()
+        for k, member in enumerate(self.members):
+            if member.num_timesteps < self.learning_starts:
+                buffer_action = member.policy.scale_action(member.action_space.sample()[None])
+            else:
+                buffer_action = policy_actions[k]
+            action = member.policy.unscale_action(buffer_action)
+            new_obs, rewards, dones, infos = member.env.step(action)
+            member.num_timesteps += 1
+            member._update_info_buffer(infos, dones)
+            member._store_transition(
+                member.replay_buffer, buffer_action, new_obs, rewards, dones, infos
+            )  # type: ignore[arg-type]
+            member._update_current_progress_remaining(member.num_timesteps, member._total_timesteps)
+            member._episode_num += int(dones.sum())
+
+    def _train(self) -> None:
+        """One gradient step of every member: SB3's ``SAC.train(1)`` for S seeds at once."""
+        for member in self.members:
+            member._advance_regularisers()
+        self._set_learning_rate()
+        obs, actions, next_obs, rewards, dones = self._sample()
+        actions_pi, log_prob = self.actor.sample(obs, self._standard_normal(self.batch_size))
+
+        if self._entropy_replaced():
+            alpha = torch.zeros((self.n_seeds, 1, 1), device=self.device)
+        elif self.learns_alpha:
+            alpha = self.log_alpha.detach().exp().unsqueeze(1)
+            alpha_loss = -(self.log_alpha.unsqueeze(1) * (log_prob + self.target_entropy).detach())
+            self.alpha_optimizer.zero_grad()
+            alpha_loss.mean(dim=(1, 2)).sum().backward()
+            self.alpha_optimizer.step()
+            self._log("ent_coef_loss", alpha_loss.detach().mean(dim=(1, 2)))
+        else:
+            alpha = self.log_alpha.exp().unsqueeze(1)
+        self._log("ent_coef", alpha.reshape(-1))
+
+        with torch.no_grad():
+            next_actions, next_log_prob = self.actor.sample(
+                next_obs, self._standard_normal(self.batch_size)
+            )
+            next_q = self.critic_target(next_obs, next_actions).min(dim=-1, keepdim=True).values
+            target_q = rewards + (1 - dones) * self.gamma * (next_q - alpha * next_log_prob)
+
+        current_q = self.critic(obs, actions)  # (S, B, n_critics)
+        critic_loss = 0.5 * (current_q - target_q).square().mean(dim=1).sum(dim=-1)  # (S,)
+        critic_loss = critic_loss + self._penalties("critic", self.critic, obs)
+        self.critic_optimizer.zero_grad()
+        critic_loss.sum().backward()
+        self.critic_optimizer.step()
+        self._log("critic_loss", critic_loss.detach())
+
+        min_q_pi = self.critic(obs, actions_pi).min(dim=-1, keepdim=True).values
+        actor_loss = (alpha * log_prob - min_q_pi).mean(dim=(1, 2))
+        actor_loss = actor_loss + self._penalties("actor", self.actor, obs)
+        self.actor_optimizer.zero_grad()
+        trainable = [p for p in self.actor.parameters() if p.requires_grad]
+        actor_loss.sum().backward(inputs=trainable)
+        self.actor_optimizer.step()
+        self._log("actor_loss", actor_loss.detach())
+
+        if self._gradient_steps % self.target_update_interval == 0:
+            with torch.no_grad():
+                torch._foreach_lerp_(
+                    list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau
+                )
+        self._gradient_steps += 1
+        for member in self.members:
+            member._n_updates += 1
+
+    def _sample(self) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """A batch of every member's replay buffer, from its own sampler: observations, actions,
+        next observations ``(S, B, ·)``, rewards and dones ``(S, B, 1)`` (a timeout is not a
+        done, as SB3's ``handle_timeout_termination``)."""
+        columns: list[list[np.ndarray]] = [[], [], [], [], []]
+        for member, rng in zip(self.members, self._samplers, strict=True):
+            buffer = member.replay_buffer
+            index = _draw(buffer, rng, self.batch_size)  # type: ignore[arg-type]
+            done = buffer.dones[index, 0] * (1 - buffer.timeouts[index, 0])  # type: ignore[union-attr]
+            for column, value in zip(columns, (
+                buffer.observations[index, 0], buffer.actions[index, 0],  # type: ignore[union-attr]
+                buffer.next_observations[index, 0], buffer.rewards[index, 0], done,  # type: ignore[union-attr]
+            ), strict=True):  # fmt: skip
+                column.append(value)
+        obs, actions, next_obs, rewards, dones = (
+            torch.as_tensor(np.stack(column), dtype=torch.float32, device=self.device)
+            for column in columns
+        )
+        return obs, actions, next_obs, rewards.unsqueeze(-1), dones.unsqueeze(-1)
+
+    def _standard_normal(self, batch: int) -> Tensor:
+        """``(S, batch, A)`` standard normal noise, seed k's from seed k's generator."""
+        shape = (batch, self.members[0].action_space.shape[0])
+        return torch.stack(
+            [torch.randn(shape, generator=g, device=self.device) for g in self._noise]
+        )
+
+    def _penalties(self, target: str, network: SeedNetwork, obs: Tensor) -> Tensor:
+        """``(S,)`` each member's regularisers' penalties on ``target`` (``"actor"``,
+        ``"critic"``), on its own slice of ``network`` and its own batch."""
+        calls = self._penalty_calls[target]
+        if not calls[0].regularisers:
+            return torch.zeros(self.n_seeds, device=self.device)
+        totals = []
+        for k, call in enumerate(calls):
+            penalties = call.on(network.seed_parameters(k), obs[k])
+            totals.append(sum(penalties.values()))
+            for name, value in penalties.items():
+                self._log_member(name, k, value.detach())
+        return torch.stack([t.to(self.device) for t in totals])
+
+    def _entropy_replaced(self) -> bool:
+        return self.members[0]._entropy_replaced()
+
+    def _set_learning_rate(self) -> None:
+        member = self.members[0]
+        rate = member.lr_schedule(member._current_progress_remaining)
+        optimizers = [self.actor_optimizer, self.critic_optimizer]
+        if self.learns_alpha:
+            optimizers.append(self.alpha_optimizer)
+        for optimizer in optimizers:
+            for group in optimizer.param_groups:
+                group["lr"] = rate
+
+    # -- logs ------------------------------------------------------------------------------
+
+    def _log(self, key: str, values: Tensor) -> None:
+        self._logs.setdefault(key, []).append(values)
+
+    def _log_member(self, key: str, k: int, value: Tensor) -> None:
+        self._logs.setdefault(f"{key}@{k}", []).append(value)
+
+    def _record_logs(self) -> None:
+        """Each member's ``train/*`` (and ``reg/*``) values, averaged over the gradient steps of
+        this :meth:`learn`, into its SB3 logger (as SB3's ``train`` records them)."""
+        means = {
+            key: torch.stack(values).mean(dim=0).cpu()
+            for key, values in self._logs.items()
+            if values
+        }
+        self._logs = {}
+        for k, member in enumerate(self.members):
+            member.logger.record("train/n_updates", member._n_updates, exclude="tensorboard")
+            for key, value in means.items():
+                if "@" in key:
+                    name, owner = key.rsplit("@", 1)
+                    if int(owner) == k:
+                        member.logger.record(name, float(value))
+                else:
+                    member.logger.record(f"train/{key}", float(value[k]))
+
+    # -- members ---------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def sync(self) -> None:
+        """Write the stacked state into the members: after this each member is the agent its
+        seed's unbatched run would hold (weights, target critics, entropy coefficient, Adam
+        moments), to evaluate, probe and save as one."""
+        for k, member in enumerate(self.members):
+            self.actor.unstack_into(k, member.actor)
+            self.critic.unstack_into(k, member.critic)
+            self.critic_target.unstack_into(k, member.critic_target)
+            _unstack_optimizer(self.actor_optimizer, k, member.actor.optimizer)
+            _unstack_optimizer(self.critic_optimizer, k, member.critic.optimizer)
+            if self.learns_alpha:
+                member.log_ent_coef.copy_(self.log_alpha[k])
+                _unstack_optimizer(self.alpha_optimizer, k, member.ent_coef_optimizer)
+
+
+class _Holder(nn.Module):
+    """One tensor as a module's only parameter ``value`` (the entropy coefficient's log)."""
+
+    def __init__(self, value: Tensor) -> None:
+        super().__init__()
+        self._parameters["value"] = value  # the very tensor, not a copy
+
+
+class _PenaltyCall(nn.Module):
+    """A member's regularisers on one target as a module whose parameters are the target
+    network's (``network.<name>``), so ``functional_call`` evaluates them on a seed's slice."""
+
+    def __init__(self, member: RegularisedSAC, target: str) -> None:
+        super().__init__()
+        self.member = [member]  # not a submodule: only the network's parameters are swapped
+        self.network = member.actor if target == "actor" else member.critic
+        self.target = target
+
+    @property
+    def regularisers(self) -> list[Regulariser]:
+        member = self.member[0]
+        if not member.finetuning:
+            return []
+        return [reg for reg in member.regularisers if reg.target == self.target]
+
+    def forward(self, obs: Tensor) -> dict[str, Tensor]:
+        return self.member[0]._penalties(self.target, obs)
+
+    def on(self, params: dict[str, Tensor], obs: Tensor) -> dict[str, Tensor]:
+        """The named penalties with ``params`` (one seed's, by the network's names) in place of
+        the network's own, at the online batch ``obs (B, obs_dim)``."""
+        device = next(self.network.parameters()).device
+        swapped = {f"network.{name}": value.to(device) for name, value in params.items()}
+        return torch.func.functional_call(self, swapped, (obs.to(device),))
+
+
+def _draw(buffer: ReplayBuffer, rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` slots of ``buffer`` drawn uniformly over what it holds, as its ``sample`` draws
+    them (episodic memory: protected and online transitions alike)."""
+    if isinstance(buffer, EpisodicMemoryBuffer):
+        return buffer.slots(rng.integers(0, buffer.size(), size=n))
+    upper = buffer.buffer_size if buffer.full else buffer.pos
+    return rng.integers(0, upper, size=n)
+
+
+def _stack_optimizer(
+    optimizers: Sequence[torch.optim.Optimizer], network: nn.Module, stacked: nn.Module
+) -> torch.optim.Optimizer:
+    """One optimiser of ``optimizers[0]``'s class and settings over ``stacked``'s parameters (in
+    the order ``optimizers[0]`` holds ``network``'s), with every member's state (Adam's moments
+    and step) stacked on the seed axis."""
+    first = optimizers[0]
+    by_name = dict(stacked.named_parameters())
+    names = _names(network, first)
+    settings = dict(first.defaults)
+    if isinstance(first, torch.optim.Adam) and not settings.get("differentiable"):
+        # One kernel per tensor for the whole update (the same arithmetic as Adam's loop).
+        settings.update(foreach=None, fused=True)
+    optimizer = type(first)([by_name[name] for name in names], **settings)
+    states = [opt.state_dict()["state"] for opt in optimizers]
+    if not any(states):
+        return optimizer
+    if not all(len(state) == len(states[0]) for state in states):
+        raise ConfigError("the members' optimisers are at different points (some never stepped)")
+    state = {}
+    for index in states[0]:
+        entry = {}
+        for key, value in states[0][index].items():
+            values = [s[index][key] for s in states]
+            same_step = key == "step" and all(torch.equal(v, value) for v in values)
+            if key == "step" and not same_step:
+                raise ConfigError("the members' optimisers have taken different numbers of steps")
+            entry[key] = value.clone() if key == "step" else torch.stack(values)
+        state[index] = entry
+    saved = optimizer.state_dict()
+    saved["state"] = state
+    optimizer.load_state_dict(saved)
+    return optimizer
+
+
+@torch.no_grad()
+def _unstack_optimizer(stacked: torch.optim.Optimizer, k: int, member: torch.optim.Optimizer):
+    """Seed k's part of ``stacked``'s state into the member's optimiser (the parameters match
+    by position: :func:`_stack_optimizer` keeps the member's order)."""
+    for own, batched in zip(member.param_groups[0]["params"], stacked.param_groups[0]["params"],
+                            strict=True):  # fmt: skip
+        if batched not in stacked.state:
+            continue
+        member.state[own] = {
+            key: value.clone() if key == "step" else value[k].to(own.device).clone()
+            for key, value in stacked.state[batched].items()
+        }
+
+
+def _names(network: nn.Module, optimizer: torch.optim.Optimizer) -> list[str]:
+    """The names in ``network`` of ``optimizer``'s parameters, in its order."""
+    names = {id(param): name for name, param in network.named_parameters()}
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    missing = [i for i, p in enumerate(params) if id(p) not in names]
+    if missing or len(optimizer.param_groups) != 1:
+        raise ConfigError("a member's optimiser holds parameters outside its network")
+    return [names[id(p)] for p in params]
+
+
+def _check(members: Sequence[RegularisedSAC]) -> None:
+    """Refuse members that cannot be one batched computation, naming why."""
+    if not members:
+        raise ConfigError("SeedBatchedSAC needs at least one member")
+    first = members[0]
+    for member in members:
+        if not isinstance(member, RegularisedSAC) or not isinstance(member.actor, MultiHeadActor):
+            raise ConfigError("SeedBatchedSAC batches RegularisedSAC agents with the CW network")
+        if member.n_envs != 1 or member.use_sde or member.action_noise is not None:
+            raise ConfigError(
+                "SeedBatchedSAC: one environment per member, no gSDE, no action noise"
+            )
+        if member.train_freq.frequency != 1 or member.train_freq.unit.value != "step":
+            raise ConfigError("SeedBatchedSAC: members must train every environment step")
+        if member.gradient_steps != 1 or member.replay_buffer.optimize_memory_usage:
+            raise ConfigError(
+                "SeedBatchedSAC: one gradient step per step, no optimize_memory_usage"
+            )
+        for name in SHARED:
+            if getattr(member, name) != getattr(first, name):
+                raise ConfigError(
+                    f"SeedBatchedSAC: members differ in {name} ({getattr(member, name)!r} and "
+                    f"{getattr(first, name)!r}); batch only seeds of one configuration"
+                )
+        if [reg.name for reg in member.regularisers] != [reg.name for reg in first.regularisers]:
+            raise ConfigError("SeedBatchedSAC: the members' regularisers differ")
+        if member.finetuning != first.finetuning:
+            raise ConfigError("SeedBatchedSAC: some members are fine-tuning and some are not")
+    seeds = [member.seed for member in members]
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"SeedBatchedSAC: members share seeds {seeds}; each needs its own")

@@ -1,0 +1,242 @@
+"""Seed-batched SAC against the unbatched agent: the same update, independent seeds, and the
+same learning on a small task."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from torch.distributions import normal
+
+from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
+from forgetting_bench.agents.networks import CWSACPolicy
+from forgetting_bench.agents.sac import RegularisedSAC
+from forgetting_bench.agents.seed_batched_sac import SeedBatchedSAC
+from forgetting_bench.agents.seed_networks import SeedActor, SeedCritic
+from forgetting_bench.agents.training_state import load_training_state, save_training_state
+from forgetting_bench.errors import ConfigError
+from forgetting_bench.regularisers import EWC, L2, BehaviouralCloning, KLToPrior
+from forgetting_bench.regularisers.base import PretrainData
+
+
+class Reach(gym.Env):
+    """A point on [-1, 1] steered to a goal in 20 steps; reward −|goal − x|. The observation is
+    (x, goal, a one-hot of two stages), the CW network's layout: the stage is 1 when the goal
+    is right of the start, so both heads learn."""
+
+    def __init__(self) -> None:
+        # Spaces of its own: SB3 seeds the action space, which draws the warm-up actions.
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
+        self.action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.goal = self.np_random.uniform(-1, 1, size=2)
+        self.t = 0
+        return self._obs(), {}
+
+    def _obs(self) -> np.ndarray:
+        stage = np.eye(2)[int(self.goal > 0)]
+        return np.array([self.x, self.goal, *stage], dtype=np.float32)
+
+    def step(self, action):
+        self.x = float(np.clip(self.x + 0.25 * float(action[0]), -1, 1))
+        self.t += 1
+        return self._obs(), -abs(self.goal - self.x), False, self.t >= 20, {}
+
+
+def member(seed: int, regularisers=(), **kwargs) -> RegularisedSAC:
+    agent = RegularisedSAC(
+        CWSACPolicy, Reach(), seed=seed, device="cpu", learning_rate=3e-3, batch_size=32,
+        buffer_size=5_000, learning_starts=100, regularisers=list(regularisers),
+        policy_kwargs=dict(one_hot_start=2, n_heads=2, width=32, depth=2), **kwargs,
+    )  # fmt: skip
+    agent.set_logger(Logger(None, []))
+    return agent
+
+
+def trunk_and_heads(network: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {name: p.detach().clone() for name, p in network.named_parameters()}
+
+
+def test_a_stacked_network_computes_what_each_network_computes_alone() -> None:
+    members = [member(seed) for seed in range(3)]
+    actor = SeedActor([m.actor for m in members])
+    critic = SeedCritic([m.critic for m in members])
+    obs = torch.randn(3, 5, 4)
+    obs[..., 2:] = torch.eye(2)[torch.randint(2, (3, 5))]
+    actions = torch.rand(3, 5, 1) * 2 - 1
+    mean, log_std = actor.dist_params(obs)
+    q = critic(obs, actions)
+    for k, m in enumerate(members):
+        own_mean, own_log_std, _ = m.actor.get_action_dist_params(obs[k])
+        torch.testing.assert_close(mean[k], own_mean)
+        torch.testing.assert_close(log_std[k], own_log_std)
+        torch.testing.assert_close(q[k], torch.cat(m.critic(obs[k], actions[k]), dim=1))
+    # Seed k's parameters, by the single network's names, are views of the stack.
+    views = actor.seed_parameters(1)
+    assert views.keys() == dict(members[1].actor.named_parameters()).keys()
+    assert views["trunk.0.weight"].data_ptr() == actor.trunk[0].weight[1].data_ptr()
+
+
+def test_one_batched_gradient_step_is_sb3_sac_s_step_for_every_seed(monkeypatch) -> None:
+    """The batched step against ``RegularisedSAC.train(1)`` (SB3's ``SAC.train``) of each
+    member, given the batch and the noise the batched step drew."""
+    members = [member(seed) for seed in (0, 1, 2)]
+    batch = SeedBatchedSAC(members)
+    batch.learn(101, [10, 11, 12], first=True)  # fills the buffers; one gradient step at 101
+    drawn, noises = [], []
+    sample, normal_noise = batch._sample, batch._standard_normal
+    monkeypatch.setattr(batch, "_sample", lambda: drawn.append(sample()) or drawn[-1])
+    monkeypatch.setattr(
+        batch, "_standard_normal", lambda n: noises.append(normal_noise(n)) or noises[-1]
+    )
+    batch.sync()  # the members hold the state of the batch after its first step
+    batch._train()
+    obs, actions, next_obs, rewards, dones = drawn[0]
+    for k, m in enumerate(members):
+        samples = ReplayBufferSamples(obs[k], actions[k], next_obs[k], dones[k], rewards[k])
+        monkeypatch.setattr(m.replay_buffer, "sample", lambda *_, s=samples, **__: s)
+        queue = [noise[k] for noise in noises]
+        monkeypatch.setattr(normal, "_standard_normal", lambda *_, q=queue, **__: q.pop(0))
+        m.train(gradient_steps=1, batch_size=32)
+        assert not queue  # SB3 drew the same two noises
+        for network, stacked in ((m.actor, batch.actor), (m.critic, batch.critic),
+                                 (m.critic_target, batch.critic_target)):  # fmt: skip
+            for name, value in stacked.seed_parameters(k).items():
+                torch.testing.assert_close(
+                    value, dict(network.named_parameters())[name], atol=2e-6, rtol=1e-5
+                )
+        torch.testing.assert_close(batch.log_alpha[k], m.log_ent_coef, atol=1e-7, rtol=1e-6)
+
+
+def test_no_seed_reads_another_seed_s_data() -> None:
+    """Seed 0 learns the same in two batches whose other seed differs."""
+    runs = []
+    for other in (1, 2):
+        batch = SeedBatchedSAC([member(0), member(other)])
+        batch.learn(150, [7, 100 + other], first=True)
+        runs.append(trunk_and_heads(batch.actor))
+    for name, value in runs[0].items():
+        torch.testing.assert_close(value[0], runs[1][name][0], atol=1e-6, rtol=0)
+        assert not torch.allclose(value[1], runs[1][name][1])
+
+
+def test_a_batch_resumed_from_its_members_checkpoints_equals_an_uninterrupted_one(
+    tmp_path,
+) -> None:
+    straight = SeedBatchedSAC([member(0), member(1)])
+    straight.learn(130, [1, 2], first=True)
+    straight.learn(40, [3, 4], first=False)
+
+    first = SeedBatchedSAC([member(0), member(1)])
+    first.learn(130, [1, 2], first=True)
+    first.sync()
+    loaded = []
+    for k, m in enumerate(first.members):
+        save_training_state(m, tmp_path / str(k))
+        loaded.append(load_training_state(RegularisedSAC, tmp_path / str(k), Reach(), device="cpu"))
+        loaded[-1].set_logger(Logger(None, []))
+    resumed = SeedBatchedSAC(loaded)
+    resumed.learn(40, [3, 4], first=False)
+    for a, b in ((straight.actor, resumed.actor), (straight.critic, resumed.critic),
+                 (straight.critic_target, resumed.critic_target)):  # fmt: skip
+        for name, value in a.named_parameters():
+            torch.testing.assert_close(value, dict(b.named_parameters())[name], atol=0, rtol=0)
+    torch.testing.assert_close(straight.log_alpha, resumed.log_alpha, atol=0, rtol=0)
+    assert [m.num_timesteps for m in resumed.members] == [170, 170]
+
+
+def test_each_seed_s_regularisers_penalise_its_own_slice() -> None:
+    """Every kind of actor regulariser, started by each member on its π_pre: the batched
+    penalty of seed k is member k's penalty of its own weights, and its gradient reaches
+    seed k's weights only."""
+    members = []
+    for seed in (0, 1):
+        m = member(seed, [L2(2.0), EWC(100.0, n_states=64), BehaviouralCloning(1.0, batch_size=16),
+                          KLToPrior(0.5)])  # fmt: skip
+        states = torch.rand(200, 4) * 2 - 1
+        states[:, 2:] = torch.eye(2)[torch.randint(2, (200,))]
+        m.start_finetuning(PretrainData(states))
+        members.append(m)
+    batch = SeedBatchedSAC(members)
+    with torch.no_grad():  # move the batch away from the anchors, differently per seed
+        for param in batch.actor.parameters():
+            param.add_(0.05 * torch.randn_like(param))
+    obs = torch.rand(2, 32, 4)
+    saved = [[reg.state_dict() for reg in m.regularisers] for m in members]
+    penalties = batch._penalties("actor", batch.actor, obs)
+    batch.sync()
+    for k, m in enumerate(members):
+        for reg, state in zip(m.regularisers, saved[k], strict=True):
+            reg.load_state_dict(state)  # BC draws the same memory batch again
+        own = sum(m._penalties("actor", obs[k]).values())
+        torch.testing.assert_close(penalties[k], own)
+    penalties[0].backward()
+    weight = batch.actor.trunk[0].weight.grad
+    assert weight[0].abs().sum() > 0 and torch.equal(weight[1], torch.zeros_like(weight[1]))
+
+
+def test_episodic_memory_is_sampled_with_the_online_transitions() -> None:
+    settings = dict(replay_buffer_class=EpisodicMemoryBuffer,
+                    replay_buffer_kwargs=dict(protected_size=200))  # fmt: skip
+    members = [member(seed, **settings) for seed in (0, 1)]
+    for m in members:
+        n = 200
+        obs = np.zeros((n, 4), np.float32)
+        m.replay_buffer.protect(obs, obs, np.zeros((n, 1)), np.full(n, 123.0), np.zeros(n))
+    batch = SeedBatchedSAC(members)
+    batch.learn(200, [5, 6], first=True)  # as many online transitions as protected ones
+    batch._samplers = [np.random.default_rng(0), np.random.default_rng(1)]
+    rewards = torch.cat([batch._sample()[3] for _ in range(50)], dim=1)  # (2, 1600, 1)
+    protected = (rewards == 123.0).float().mean(dim=(1, 2))
+    torch.testing.assert_close(protected, torch.full((2,), 0.5), atol=0.05, rtol=0)
+
+
+def test_members_of_different_configurations_are_refused() -> None:
+    with pytest.raises(ConfigError, match="members differ in batch_size"):
+        SeedBatchedSAC([member(0), _with(member(1), batch_size=64)])
+    with pytest.raises(ConfigError, match=r"share seeds \[0, 0\]"):
+        SeedBatchedSAC([member(0), member(0)])
+
+
+def _with(agent: RegularisedSAC, **values) -> RegularisedSAC:
+    for name, value in values.items():
+        setattr(agent, name, value)
+    return agent
+
+
+def _mean_return(agent: RegularisedSAC, episodes: int = 20) -> float:
+    env, total = Reach(), 0.0
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=10_000 + episode)
+        done = False
+        while not done:
+            action = agent.predict(obs, deterministic=True)[0]
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += reward
+            done = terminated or truncated
+    return total / episodes
+
+
+@pytest.mark.slow
+def test_batched_seeds_learn_as_separate_runs_do() -> None:
+    """Four seeds batched and four separate runs of the same budget: every seed learns (far
+    above the untrained policy), and the two groups' returns agree within their noise."""
+    seeds, steps = [0, 1, 2, 3], 1_000
+    untrained = np.mean([_mean_return(member(seed)) for seed in seeds])
+    separate = []
+    for seed in seeds:
+        agent = member(seed)
+        agent.learn(steps)
+        separate.append(_mean_return(agent))
+    batch = SeedBatchedSAC([member(seed) for seed in seeds])
+    batch.learn(steps, seeds, first=True)
+    batch.sync()
+    batched = [_mean_return(m) for m in batch.members]
+    assert min(separate + batched) > untrained / 4, (untrained, separate, batched)
+    spread = np.sqrt(np.var(separate, ddof=1) / 4 + np.var(batched, ddof=1) / 4)
+    assert abs(np.mean(separate) - np.mean(batched)) < 3 * spread + 0.05, (separate, batched)
