@@ -128,6 +128,15 @@ def build_parser() -> argparse.ArgumentParser:
         "workers; 1 on a Ray cluster or Slurm)",
     )
     p.add_argument(
+        "--seed-batch",
+        type=_positive_int,
+        default=1,
+        metavar="S",
+        help="train up to S seeds of one configuration as one batched computation, on any "
+        "executor (RoboticSequence with SAC; each seed keeps its own run directory; CUDA when "
+        "present); default: 1, every cell alone",
+    )
+    p.add_argument(
         "--methods", default=None, help="run only these methods (comma-separated) of the matrix"
     )
     p.add_argument(
@@ -425,6 +434,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 args.threads_per_worker,
                 progress=not args.no_progress,
                 backend=backend,
+                seed_batch=args.seed_batch,
             )
     except (KeyboardInterrupt, _Terminated) as stop:
         print(

@@ -1,6 +1,10 @@
 """Run matrix cells in parallel, resumably and failure-isolated, on a :class:`Backend`: local
 worker processes here, Ray or Slurm in :mod:`forgetting_bench.experiment.scale`.
 
+A job is one cell or, with ``seed_batch`` > 1, a :class:`SeedBatch`: cells that differ only by
+seed, of a testbed that can train seeds as one batched computation (:attr:`Testbed.run_seeds`:
+RoboticSequence with SAC), each still writing its own run directory.
+
 A cell whose run directory is complete (marked so, and every file it vouches for whole) is
 skipped; an incomplete one (killed, crashed) is redone, from its checkpoint if it left one, and a
 damaged one (marked complete, a file torn or altered since) is cleared and redone. An exception
@@ -13,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import multiprocessing
 import os
 import signal
@@ -114,14 +119,104 @@ def execute_cell(cell: Cell, results: Path, command: list[str]) -> str | None:
     return None
 
 
-def execute_cell_job(cell: Cell, results: Path, command: list[str], threads: int) -> str | None:
-    """:func:`execute_cell` in a worker of any backend, with ``threads`` torch threads."""
+@dataclass(frozen=True)
+class SeedBatch:
+    """Cells that differ only by seed, trained as one seed-batched computation."""
+
+    cells: tuple[Cell, ...]
+
+
+Job = Cell | SeedBatch
+"""What a backend runs: one cell, or a batch of seeds."""
+
+
+def seed_batches(cells: Sequence[Cell], size: int) -> list[Job]:
+    """``cells`` as jobs: those of a testbed that batches seeds (and can batch this cell's
+    method) grouped into :class:`SeedBatch` es of at most ``size`` seeds of one configuration,
+    in the order their first cell comes; the others (and groups of one) alone."""
+    groups: dict[str, list[Cell]] = {}
+    for cell in cells:
+        bed = registry.testbeds[cell.testbed]
+        batchable = size > 1 and bed.batchable(cell.config, cell.method_config)
+        # Everything but the seed (a cell's method parameters are a dict: not hashable).
+        key = repr(dataclasses.replace(cell, seed=0)) if batchable else cell.run_id
+        groups.setdefault(key, []).append(cell)
+    jobs: list[Job] = []
+    for group in groups.values():
+        for start in range(0, len(group), max(size, 1)):
+            part = tuple(group[start : start + size])
+            jobs.append(part[0] if len(part) == 1 else SeedBatch(part))
+    return jobs
+
+
+def cells_of(job: Job) -> tuple[Cell, ...]:
+    return job.cells if isinstance(job, SeedBatch) else (job,)
+
+
+def execute_seed_batch(
+    batch: SeedBatch, results: Path, command: list[str]
+) -> dict[str, str | None]:
+    """Run a batch of seeds into their run directories (each locked throughout, as
+    :func:`execute_cell` locks one); by run id, None on success, else a one-line reason (one
+    for every cell of the batch when it fails: they trained as one)."""
+    cells = batch.cells
+    reasons: dict[str, str | None] = {cell.run_id: None for cell in cells}
+    try:
+        registry.load_plugins(cells[0].plugins)
+    except ConfigError as error:
+        return dict.fromkeys(reasons, str(error))
+    run_dirs = [RunDirectory(results, cell.run_id) for cell in cells]
+    start = time.perf_counter()
+    try:
+        with contextlib.ExitStack() as locks:
+            for run_dir in run_dirs:
+                locks.enter_context(run_dir.lock())
+            todo = [(c, d) for c, d in zip(cells, run_dirs, strict=True) if not d.complete]
+            if not todo:
+                return reasons
+            bed, first = registry.testbeds[cells[0].testbed], todo[0][0]
+            for cell, run_dir in todo:
+                run_dir.start(cell.to_dict(), command)
+            assert bed.run_seeds is not None
+            outcomes = bed.run_seeds(
+                first.config, [c.seed for c, _ in todo], first.method_config,
+                work_dirs=[d.path for _, d in todo],
+            )  # fmt: skip
+            elapsed = time.perf_counter() - start
+            for (_, run_dir), result in zip(todo, outcomes, strict=True):
+                run_dir.finish(result, elapsed)
+    except CellLockedError as error:
+        return dict.fromkeys(reasons, str(error))
+    except Exception as error:
+        trace = traceback.format_exc()
+        for run_dir in run_dirs:
+            if not run_dir.complete:
+                with contextlib.suppress(OSError):
+                    run_dir.fail(trace)
+        return dict.fromkeys(reasons, f"{type(error).__name__}: {error}")
+    return reasons
+
+
+def execute_cell_job(
+    job: Job, results: Path, command: list[str], threads: int
+) -> str | dict[str, str | None] | None:
+    """:func:`execute_cell` (or, for a :class:`SeedBatch`, :func:`execute_seed_batch`) in a
+    worker of any backend, with ``threads`` torch threads."""
     import torch
 
     torch.set_num_threads(threads)
     with contextlib.suppress(RuntimeError):  # settable only before the worker's first parallel op
         torch.set_num_interop_threads(1)
-    return execute_cell(cell, Path(results), command)
+    if isinstance(job, SeedBatch):
+        return execute_seed_batch(job, Path(results), command)
+    return execute_cell(job, Path(results), command)
+
+
+def reasons_of(job: Job, outcome: str | dict[str, str | None] | None) -> dict[str, str | None]:
+    """A job's outcome by run id (a batch whose worker died fails every cell of it)."""
+    if isinstance(outcome, dict):
+        return outcome
+    return {cell.run_id: outcome for cell in cells_of(job)}
 
 
 def default_threads(workers: int) -> int:
@@ -130,17 +225,17 @@ def default_threads(workers: int) -> int:
 
 
 class Backend(Protocol):
-    """Where cells run: submit one, wait for some, read how each ended."""
+    """Where jobs run: submit one, wait for some, read how each ended."""
 
-    def submit(self, cell: Cell, results: Path, command: list[str]) -> Any:
-        """Start the cell; return a handle."""
+    def submit(self, job: Job, results: Path, command: list[str]) -> Any:
+        """Start the job (:func:`execute_cell_job`); return a handle."""
 
     def wait(self, handles: list[Any], timeout: float) -> list[Any]:
         """The handles that have finished, waiting at most ``timeout`` seconds for one."""
 
-    def outcome(self, handle: Any) -> str | None:
-        """None if the finished cell succeeded, else a one-line reason (also for a job that
-        died without reporting)."""
+    def outcome(self, handle: Any) -> str | dict[str, str | None] | None:
+        """What :func:`execute_cell_job` returned: None if the finished cell succeeded, else a
+        one-line reason (also for a job that died without reporting); a batch's by run id."""
 
     def close(self, cancel: bool) -> None:
         """Release the workers; with ``cancel``, stop running cells (Ctrl-C)."""
@@ -170,13 +265,13 @@ class LocalBackend:
             workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker
         )
 
-    def submit(self, cell: Cell, results: Path, command: list[str]) -> Future:
-        return self.pool.submit(execute_cell_job, cell, results, command, self.threads)
+    def submit(self, job: Job, results: Path, command: list[str]) -> Future:
+        return self.pool.submit(execute_cell_job, job, results, command, self.threads)
 
     def wait(self, handles: list[Future], timeout: float) -> list[Future]:
         return list(wait(handles, timeout=timeout, return_when=FIRST_COMPLETED)[0])
 
-    def outcome(self, handle: Future) -> str | None:
+    def outcome(self, handle: Future) -> str | dict[str, str | None] | None:
         try:
             return handle.result()
         except BrokenProcessPool:
@@ -197,9 +292,11 @@ def run_cells(
     threads_per_worker: int | None = None,
     progress: bool = True,
     backend: Backend | None = None,
+    seed_batch: int = 1,
 ) -> MatrixOutcome:
-    """Run every incomplete cell of ``cells``, at most ``workers`` at a time, on ``backend``
-    (default: :class:`LocalBackend` with ``workers`` processes).
+    """Run every incomplete cell of ``cells``, at most ``workers`` jobs at a time, on
+    ``backend`` (default: :class:`LocalBackend` with ``workers`` processes); ``seed_batch``:
+    the most seeds of one configuration trained as one job (:func:`seed_batches`).
 
     An exception in the driver (KeyboardInterrupt, the CLI's SIGTERM) stops the workers and
     is raised again; what was complete stays complete and a rerun resumes.
@@ -217,23 +314,23 @@ def run_cells(
     cell_bars = _CellBars(progress, refresh)
     if backend is None:
         backend = LocalBackend(workers, threads_per_worker or default_threads(workers))
-    queue, running = deque(todo), {}
+    queue, running = deque(seed_batches(todo, seed_batch)), {}
     try:
         while queue or running:
             while queue and len(running) < workers:
-                cell = queue.popleft()
-                running[backend.submit(cell, results, command)] = cell
+                job = queue.popleft()
+                running[backend.submit(job, results, command)] = job
             done = backend.wait(list(running), POLL_SECONDS)
-            cell_bars.update(results, running.values())
+            cell_bars.update(results, [c for job in running.values() for c in cells_of(job)])
             for handle in done:
-                cell = running.pop(handle)
-                cell_bars.close(cell.run_id)
-                reason = backend.outcome(handle)
-                if reason is None:
-                    outcome.ran.append(cell.run_id)
-                else:
-                    outcome.failed[cell.run_id] = reason
-                bar.update()
+                job = running.pop(handle)
+                for run_id, reason in reasons_of(job, backend.outcome(handle)).items():
+                    cell_bars.close(run_id)
+                    if reason is None:
+                        outcome.ran.append(run_id)
+                    else:
+                        outcome.failed[run_id] = reason
+                    bar.update()
                 bar.set_postfix(failed=len(outcome.failed), refresh=False)
     except BaseException:
         backend.close(cancel=True)

@@ -25,8 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from forgetting_bench.errors import ConfigError
-from forgetting_bench.experiment.executor import execute_cell_job
-from forgetting_bench.experiment.matrix import Cell
+from forgetting_bench.experiment.executor import Job, execute_cell_job
 
 SUBMITIT_DIR = ".submitit"
 
@@ -54,8 +53,8 @@ class RayBackend:
         self.task = ray.remote(num_cpus=threads, max_retries=0)(execute_cell_job)
         self.submitted: list[Any] = []
 
-    def submit(self, cell: Cell, results: Path, command: list[str]) -> Any:
-        ref = self.task.remote(cell, str(Path(results).resolve()), command, self.threads)
+    def submit(self, job: Job, results: Path, command: list[str]) -> Any:
+        ref = self.task.remote(job, str(Path(results).resolve()), command, self.threads)
         self.submitted.append(ref)
         return ref
 
@@ -63,7 +62,7 @@ class RayBackend:
         self.ray.wait(handles, num_returns=1, timeout=timeout)
         return self.ray.wait(handles, num_returns=len(handles), timeout=0)[0]
 
-    def outcome(self, handle: Any) -> str | None:
+    def outcome(self, handle: Any) -> str | dict[str, str | None] | None:
         try:
             return self.ray.get(handle)
         except self.ray.exceptions.RayError as error:
@@ -109,12 +108,12 @@ class SlurmBackend:
         self.executor.update_parameters(**params)
         self.submitted: list[Any] = []
 
-    def submit(self, cell: Cell, results: Path, command: list[str]) -> Any:
-        job = self.executor.submit(
-            execute_cell_job, cell, str(Path(results).resolve()), command, self.threads
+    def submit(self, job: Job, results: Path, command: list[str]) -> Any:
+        handle = self.executor.submit(
+            execute_cell_job, job, str(Path(results).resolve()), command, self.threads
         )
-        self.submitted.append(job)
-        return job
+        self.submitted.append(handle)
+        return handle
 
     def wait(self, handles: list[Any], timeout: float) -> list[Any]:
         deadline = time.monotonic() + timeout
@@ -124,7 +123,7 @@ class SlurmBackend:
                 return done
             time.sleep(min(0.5, timeout))
 
-    def outcome(self, handle: Any) -> str | None:
+    def outcome(self, handle: Any) -> str | dict[str, str | None] | None:
         try:
             return handle.result()
         except Exception as error:  # submitit's failure carries the job's own traceback

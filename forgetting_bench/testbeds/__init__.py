@@ -64,9 +64,20 @@ class Testbed:
     report: Callable[[Results, Path], list[str]] | None = None
     """``(results, report directory) -> the Markdown lines of its section`` (empty without
     cells of it), writing its figures and tables under the report directory."""
+    run_seeds: Callable[..., list[RunResult]] | None = None
+    """``run_seeds(config, seeds, method, work_dirs=[...])`` -> one result per seed: ``run`` of
+    every seed, trained as one seed-batched computation (cells :meth:`batchable` says it can)."""
+    can_batch: Callable[[Any, MethodConfig], bool] | None = None
+    """``(config, method)``: whether ``run_seeds`` can run seeds of this cell."""
     requires: Mapping[str, str] = field(default_factory=dict)
     """Modules its runs import that reading its matrices and reports does not: module -> the
     project's extra that installs it (``{"nle": "nethack"}``)."""
+
+    def batchable(self, config: Any, method: MethodConfig) -> bool:
+        """Whether seeds of ``config`` with ``method`` can train as one batch here."""
+        return self.run_seeds is not None and (
+            self.can_batch is None or self.can_batch(config, method)
+        )
 
     def supports(self, method: str) -> bool:
         return self.methods is None or method in self.methods

@@ -374,3 +374,43 @@ def test_the_report_compares_methods_and_moves_with_its_directory(tmp_path: Path
     assert "missing (listed in matrix.json, never started): 1" in again and lost in again
     assert (copy / "report" / "tables" / "robotic_forward_transfer.csv").is_file()
     assert str(tmp_path) not in again
+
+
+@pytest.mark.slow
+def test_seed_batched_cells_write_each_seed_s_run_directory_and_resume(
+    cache: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two seeds of BC as one batch through the executor (``seed_batch=2``): each seed's run
+    directory is complete, as an unbatched cell's is. A batch killed after its seeds'
+    checkpoints at 150 — seed 0's then lost — resumes both from 0 and ends with the same
+    metrics as the uninterrupted batch. PTGM is not batched."""
+    params = ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in TINY.items())
+    text = '[[experiment]]\ntestbed = "robotic"\nmethods = ["bc"]\nseeds = 2\n'
+    text += f"params = {{ {params} }}\n"
+    cells = parse_matrix(text, "robotic-tiny").cells()
+    results = tmp_path / "results"
+    outcome = run_cells(cells, results, ["test"], progress=False, seed_batch=2)
+    assert not outcome.failed and sorted(outcome.ran) == sorted(c.run_id for c in cells)
+    reference = [RunDirectory(results, cell.run_id).metrics() for cell in cells]
+    for metrics in reference:
+        assert metrics["step"].tolist() == [0, 150, 300]
+    assert not reference[0]["kl_prior"].equals(reference[1]["kl_prior"])  # two seeds, two runs
+
+    config, bc = cells[0].config, cells[0].method_config
+    dirs = [tmp_path / "again" / str(seed) for seed in (0, 1)]
+    measure = robotic._Cell.measure
+
+    def killed_at_300(cell, step: int) -> None:
+        if step == 300:
+            raise KeyboardInterrupt
+        measure(cell, step)
+
+    monkeypatch.setattr(robotic._Cell, "measure", killed_at_300)
+    with pytest.raises(KeyboardInterrupt):
+        robotic.run_robotic_seeds(config, [0, 1], bc, dirs)
+    monkeypatch.setattr(robotic._Cell, "measure", measure)
+    shutil.rmtree(dirs[0] / "checkpoints" / "150")
+    resumed = robotic.run_robotic_seeds(config, [0, 1], bc, dirs)
+    for metrics, result in zip(reference, resumed, strict=True):
+        pd.testing.assert_frame_equal(result.metrics, metrics, check_dtype=False)
+    assert not registry.testbeds["robotic"].batchable(config, method("ptgm"))

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import copy
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -51,6 +52,7 @@ from forgetting_bench import registry
 from forgetting_bench.agents.families import AgentFamily
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
 from forgetting_bench.agents.sb3_logging import make_logger
+from forgetting_bench.agents.seed_batched_sac import SeedBatchedSAC
 from forgetting_bench.config import require
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.cka import linear_cka
@@ -238,54 +240,149 @@ def run_robotic(
 def _run(
     config: RoboticConfig, seed: int, method: MethodConfig, work_dir: Path | None
 ) -> RunResult:
-    torch.manual_seed(seed)
-    sequence = load_sequence(config.sequence)
-    learner: Learner = (
-        PTGMLearner(config, seed, method, cache_dir())
-        if method.from_play
-        else FamilyLearner(config, seed, method)
-    )
-    resumed = resume(learner.resume, work_dir, config.eval_every) if work_dir is not None else None
-    if resumed is None:
-        learner.start()
-        record, first = Record(), 0
-        if work_dir is not None:
-            shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
-    else:
-        record, first = resumed
-    model = learner.model
-    # Without a run directory, a logger that writes nowhere (SB3's default makes a folder in
-    # the temporary directory at every learn()).
-    model.set_logger(make_logger(work_dir / SB3_LOG) if work_dir is not None else Logger(None, []))
-
-    learner.open_evaluation()  # its own env: training keeps its episode in the training env
-    known = [k for k, stage in enumerate(sequence.stages) if stage in sequence.pretrained]
-    for step in range(first, config.steps + 1, config.eval_every):
+    cell = _Cell(config, seed, method, work_dir)
+    for step in cell.steps():
         if step > 0:
-            chunk = derive_seed(seed, "training-episode", step // config.eval_every)
             # The first call starts fine-tuning's own step count (and learning_starts).
-            learner.learn(config.eval_every, chunk, first=step == config.eval_every)
-        row, loglik = learner.evaluate(step, known)
-        record.add(row, loglik)
-        if work_dir is None:
-            continue
+            cell.learner.learn(config.eval_every, cell.episode_seed(step), first=cell.first(step))
+        cell.measure(step)
+    return cell.result()
+
+
+def run_robotic_seeds(
+    config: RoboticConfig,
+    seeds: Sequence[int],
+    method: MethodConfig,
+    work_dirs: Sequence[Path | None],
+    device: str = "auto",
+) -> list[RunResult]:
+    """:func:`run_robotic` of every seed, the seeds trained as one
+    :class:`~forgetting_bench.agents.seed_batched_sac.SeedBatchedSAC` (agent ``sac`` only;
+    :func:`batchable`). Each seed's run directory gets what its own run would write (metrics,
+    checkpoints, SB3 log, progress); a batch resumes from the newest evaluation point that
+    every seed has a whole checkpoint of. ``device``: where the batch computes (``auto``: CUDA
+    when present)."""
+    require(
+        batchable(config, method),
+        f"method {method.name!r} of agent {config.agent!r} cannot be seed-batched; valid: agent "
+        "'sac' with a method that fine-tunes π_pre",
+    )
+    check(config, method)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        cells = [_Cell(config, seed, method, d) for seed, d in zip(seeds, work_dirs, strict=True)]
+        _align(cells)
+        batch = SeedBatchedSAC([cell.learner.model for cell in cells], device=device)
+        for step in cells[0].steps():
+            if step > 0:
+                episodes = [cell.episode_seed(step) for cell in cells]
+                batch.learn(config.eval_every, episodes, first=cells[0].first(step))
+                batch.sync()
+            for cell in cells:
+                cell.measure(step)
+        return [cell.result() for cell in cells]
+    finally:
+        torch.set_num_threads(threads)
+
+
+def batchable(config: RoboticConfig, method: MethodConfig) -> bool:
+    """Whether seeds of this cell can train as one batch: SAC with the CW network, fine-tuning
+    (or from scratch), not PTGM."""
+    return config.agent == "sac" and not method.from_play
+
+
+def _align(cells: list[_Cell]) -> None:
+    """Resume every cell of a batch from the same evaluation point: a cell that checkpointed
+    further than another (a kill between two seeds' checkpoints) goes back to theirs."""
+    common = min(cell.start for cell in cells)
+    for cell in cells:
+        if cell.start > common:
+            cell.rewind(common)
+
+
+class _Cell:
+    """One seed's run: its learner, what it has measured, and its run directory."""
+
+    def __init__(
+        self, config: RoboticConfig, seed: int, method: MethodConfig, work_dir: Path | None
+    ) -> None:
+        self.config, self.seed, self.method, self.work_dir = config, seed, method, work_dir
+        self.sequence = load_sequence(config.sequence)
+        stages = self.sequence.stages
+        self.known = [k for k, stage in enumerate(stages) if stage in self.sequence.pretrained]
+        self._build()
+
+    def _build(self) -> None:
+        """The learner, resumed from the newest checkpoint that loads (or started)."""
+        torch.manual_seed(self.seed)
+        config, seed, method, work_dir = self.config, self.seed, self.method, self.work_dir
+        self.learner: Learner = (
+            PTGMLearner(config, seed, method, cache_dir())
+            if method.from_play
+            else FamilyLearner(config, seed, method)
+        )
+        resumed = resume(self.learner.resume, work_dir, config.eval_every) if work_dir else None
+        if resumed is None:
+            self.learner.start()
+            self.record, self.start = Record(), 0
+            if work_dir is not None:
+                shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
+        else:
+            self.record, self.start = resumed
+        # Without a run directory, a logger that writes nowhere (SB3's default makes a folder
+        # in the temporary directory at every learn()).
+        logger = make_logger(work_dir / SB3_LOG) if work_dir is not None else Logger(None, [])
+        self.learner.model.set_logger(logger)
+        self.learner.open_evaluation()  # its own env: training keeps its episode in its env
+
+    def rewind(self, start: int) -> None:
+        """Resume from the checkpoint before evaluation point ``start`` instead, discarding
+        later ones, with a learner built afresh (loading a checkpoint also restored generators
+        that a start from π_pre must find as a fresh run does)."""
+        assert self.work_dir is not None
+        checkpoints = Checkpoints(self.work_dir / CHECKPOINTS)
+        while (latest := checkpoints.latest()) is not None and latest[0] >= start:
+            checkpoints.discard(latest[0])
+        self._build()
+
+    def steps(self) -> range:
+        """The evaluation points still to measure."""
+        return range(self.start, self.config.steps + 1, self.config.eval_every)
+
+    def episode_seed(self, step: int) -> int:
+        """The seed of the training episode of the chunk ending at ``step``."""
+        return derive_seed(self.seed, "training-episode", step // self.config.eval_every)
+
+    def first(self, step: int) -> bool:
+        return step == self.config.eval_every
+
+    def measure(self, step: int) -> None:
+        """Evaluate at ``step``, and log, report and checkpoint it into the run directory."""
+        row, loglik = self.learner.evaluate(step, self.known)
+        self.record.add(row, loglik)
+        if self.work_dir is None:
+            return
+        model = self.learner.model
         for key, value in row.items():
             if key != "step":
                 model.logger.record(f"eval/{key}", value)
         model.logger.dump(step)
-        pretrained_success = float(np.mean([row[f"stage{k}"] for k in known]))
-        write_progress(work_dir, step=step, steps=config.steps, success=row["success"],
-                       pretrained=pretrained_success)  # fmt: skip
-        if step < config.steps:
-            with Checkpoints(work_dir / CHECKPOINTS).write(step) as directory:
-                learner.save(directory)
-                record.save(directory)
-    metrics = pd.DataFrame(record.rows)
-    return RunResult(
-        metrics=metrics,
-        summary={**_summary(metrics, sequence), **learner.summary()},
-        arrays={"probe_observations": learner.probe_observations, **record.arrays()},
-    )
+        pretrained_success = float(np.mean([row[f"stage{k}"] for k in self.known]))
+        write_progress(self.work_dir, step=step, steps=self.config.steps,
+                       success=row["success"], pretrained=pretrained_success)  # fmt: skip
+        if step < self.config.steps:
+            with Checkpoints(self.work_dir / CHECKPOINTS).write(step) as directory:
+                self.learner.save(directory)
+                self.record.save(directory)
+
+    def result(self) -> RunResult:
+        metrics = pd.DataFrame(self.record.rows)
+        return RunResult(
+            metrics=metrics,
+            summary={**_summary(metrics, self.sequence), **self.learner.summary()},
+            arrays={"probe_observations": self.learner.probe_observations, **self.record.arrays()},
+        )
 
 
 class FamilyLearner(Learner):

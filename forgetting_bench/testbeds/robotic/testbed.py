@@ -3,7 +3,14 @@
 from __future__ import annotations
 
 from forgetting_bench.testbeds import Testbed
-from forgetting_bench.testbeds.robotic.run import RoboticConfig, check, resolved, run_robotic
+from forgetting_bench.testbeds.robotic.run import (
+    RoboticConfig,
+    batchable,
+    check,
+    resolved,
+    run_robotic,
+    run_robotic_seeds,
+)
 from forgetting_bench.testbeds.robotic.section import section
 
 TESTBED = Testbed(
@@ -14,4 +21,6 @@ TESTBED = Testbed(
     resolve=resolved,
     check=check,
     report=section,
+    run_seeds=run_robotic_seeds,
+    can_batch=batchable,
 )
