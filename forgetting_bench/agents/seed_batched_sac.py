@@ -21,9 +21,12 @@ The update is SB3 2.9's ``SAC.train`` (:mod:`forgetting_bench.agents.sac`, the p
 regularised copy) for a batch of seeds, step for step: the entropy coefficient's step, the
 critics' on the soft Bellman target (min of the target critics, terminal transitions not
 bootstrapped, timeouts not terminal), then the actor's through the updated critics, then
-Polyak averaging every ``target_update_interval`` gradient steps. One difference that changes no
-number: the actor's loss is differentiated into the actor's weights only (SB3 also fills the
-critics' gradients there, which its next critic step zeroes).
+Polyak averaging (at every step: SB3 averages when the gradient step's index within a ``train``
+call is a multiple of ``target_update_interval``, and here every call is one gradient step).
+Two differences that change no number beyond float rounding: the actor's loss is
+differentiated into the actor's weights only (SB3 also fills the critics' gradients there, which
+its next critic step zeroes), and the trunk's first tanh is ``2σ(2x) − 1``
+(:class:`~forgetting_bench.agents.seed_networks.SigmoidTanh`).
 
 Regularisers. The members' own (started by the method on π_pre as for an unbatched run) give
 their penalties on their seed's slice of the stacked actor or critic, through
@@ -84,7 +87,6 @@ class SeedBatchedSAC:
         self.device = get_device(device)
         first = members[0]
         self.batch_size, self.gamma, self.tau = first.batch_size, first.gamma, first.tau
-        self.target_update_interval = first.target_update_interval
         self.learning_starts = first.learning_starts
         self.actor = SeedActor([m.actor for m in members]).to(self.device)
         self.critic = SeedCritic([m.critic for m in members]).to(self.device)
@@ -118,7 +120,6 @@ class SeedBatchedSAC:
         }
         self._noise: list[torch.Generator] = []
         self._samplers: list[np.random.Generator] = []
-        self._gradient_steps = 0
         self._logs: dict[str, list[Tensor]] = {}
 
     # -- learning --------------------------------------------------------------------------
@@ -185,10 +186,10 @@ class SeedBatchedSAC:
             self.alpha_optimizer.zero_grad()
             alpha_loss.mean(dim=(1, 2)).sum().backward()
             self.alpha_optimizer.step()
-            self._log("ent_coef_loss", alpha_loss.detach().mean(dim=(1, 2)))
+            self._log("train/ent_coef_loss", alpha_loss.detach().mean(dim=(1, 2)))
         else:
             alpha = self.log_alpha.exp().unsqueeze(1)
-        self._log("ent_coef", alpha.reshape(-1))
+        self._log("train/ent_coef", alpha.reshape(-1))
 
         with torch.no_grad():
             next_actions, next_log_prob = self.actor.sample(
@@ -203,7 +204,7 @@ class SeedBatchedSAC:
         self.critic_optimizer.zero_grad()
         critic_loss.sum().backward()
         self.critic_optimizer.step()
-        self._log("critic_loss", critic_loss.detach())
+        self._log("train/critic_loss", critic_loss.detach())
 
         min_q_pi = self.critic(obs, actions_pi).min(dim=-1, keepdim=True).values
         actor_loss = (alpha * log_prob - min_q_pi).mean(dim=(1, 2))
@@ -212,14 +213,14 @@ class SeedBatchedSAC:
         trainable = [p for p in self.actor.parameters() if p.requires_grad]
         actor_loss.sum().backward(inputs=trainable)
         self.actor_optimizer.step()
-        self._log("actor_loss", actor_loss.detach())
+        self._log("train/actor_loss", actor_loss.detach())
 
-        if self._gradient_steps % self.target_update_interval == 0:
-            with torch.no_grad():
-                torch._foreach_lerp_(
-                    list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau
-                )
-        self._gradient_steps += 1
+        # SB3 updates the targets when the gradient step's index within a train() call is a
+        # multiple of target_update_interval: with one gradient step per call, at every step.
+        with torch.no_grad():
+            torch._foreach_lerp_(
+                list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau
+            )
         for member in self.members:
             member._n_updates += 1
 
@@ -256,13 +257,10 @@ class SeedBatchedSAC:
         calls = self._penalty_calls[target]
         if not calls[0].regularisers:
             return torch.zeros(self.n_seeds, device=self.device)
-        totals = []
-        for k, call in enumerate(calls):
-            penalties = call.on(network.seed_parameters(k), obs[k])
-            totals.append(sum(penalties.values()))
-            for name, value in penalties.items():
-                self._log_member(name, k, value.detach())
-        return torch.stack([t.to(self.device) for t in totals])
+        each = [call.on(network.seed_parameters(k), obs[k]) for k, call in enumerate(calls)]
+        for name in each[0]:
+            self._log(name, torch.stack([p[name].detach().to(self.device) for p in each]))
+        return torch.stack([sum(p.values()).to(self.device) for p in each])  # type: ignore[union-attr]
 
     def _entropy_replaced(self) -> bool:
         return self.members[0]._entropy_replaced()
@@ -280,29 +278,18 @@ class SeedBatchedSAC:
     # -- logs ------------------------------------------------------------------------------
 
     def _log(self, key: str, values: Tensor) -> None:
+        """Record ``values (S,)``, one per member, of SB3's log key ``key`` for this step."""
         self._logs.setdefault(key, []).append(values)
 
-    def _log_member(self, key: str, k: int, value: Tensor) -> None:
-        self._logs.setdefault(f"{key}@{k}", []).append(value)
-
     def _record_logs(self) -> None:
-        """Each member's ``train/*`` (and ``reg/*``) values, averaged over the gradient steps of
+        """Each member's ``train/*`` and ``reg/*`` values, averaged over the gradient steps of
         this :meth:`learn`, into its SB3 logger (as SB3's ``train`` records them)."""
-        means = {
-            key: torch.stack(values).mean(dim=0).cpu()
-            for key, values in self._logs.items()
-            if values
-        }
+        means = {key: torch.stack(values).mean(dim=0).cpu() for key, values in self._logs.items()}
         self._logs = {}
         for k, member in enumerate(self.members):
             member.logger.record("train/n_updates", member._n_updates, exclude="tensorboard")
             for key, value in means.items():
-                if "@" in key:
-                    name, owner = key.rsplit("@", 1)
-                    if int(owner) == k:
-                        member.logger.record(name, float(value))
-                else:
-                    member.logger.record(f"train/{key}", float(value[k]))
+                member.logger.record(key, float(value[k]))
 
     # -- members ---------------------------------------------------------------------------
 

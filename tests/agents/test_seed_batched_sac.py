@@ -120,6 +120,10 @@ def test_no_seed_reads_another_seed_s_data() -> None:
         batch = SeedBatchedSAC([member(0), member(other)])
         batch.learn(150, [7, 100 + other], first=True)
         runs.append(trunk_and_heads(batch.actor))
+        # Each member's SB3 log holds its own training values.
+        logged = [m.logger.name_to_value for m in batch.members]
+        assert logged[0]["train/critic_loss"] != logged[1]["train/critic_loss"]
+        assert logged[0]["train/n_updates"] == 50
     for name, value in runs[0].items():
         torch.testing.assert_close(value[0], runs[1][name][0], atol=1e-6, rtol=0)
         assert not torch.allclose(value[1], runs[1][name][1])
@@ -169,12 +173,16 @@ def test_each_seed_s_regularisers_penalise_its_own_slice() -> None:
     obs = torch.rand(2, 32, 4)
     saved = [[reg.state_dict() for reg in m.regularisers] for m in members]
     penalties = batch._penalties("actor", batch.actor, obs)
+    penalties_by = {key: values[0] for key, values in batch._logs.items()}
     batch.sync()
     for k, m in enumerate(members):
         for reg, state in zip(m.regularisers, saved[k], strict=True):
             reg.load_state_dict(state)  # BC draws the same memory batch again
         own = sum(m._penalties("actor", obs[k]).values())
         torch.testing.assert_close(penalties[k], own)
+    batch._record_logs()
+    for k, m in enumerate(members):
+        assert m.logger.name_to_value["reg/bc"] == pytest.approx(float(penalties_by["reg/bc"][k]))
     penalties[0].backward()
     weight = batch.actor.trunk[0].weight.grad
     assert weight[0].abs().sum() > 0 and torch.equal(weight[1], torch.zeros_like(weight[1]))
