@@ -58,3 +58,29 @@ def test_slurm_without_sbatch_is_one_line_and_writes_nothing(tmp_path: Path) -> 
     assert done.returncode == 2
     assert done.stderr.count("\n") == 1 and "sbatch not found" in done.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_ray_runs_a_batch_of_seeds_into_their_own_run_directories(tmp_path: Path) -> None:
+    """``--seed-batch 2`` on a local Ray cluster: the two seeds of a setting are one task, and
+    each writes its own complete run directory."""
+    matrix = tmp_path / "two-seeds.toml"
+    matrix.write_text(
+        '[[experiment]]\ntestbed = "robotic"\nmethods = ["finetune"]\nseeds = 2\n'
+        'params = { sequence = "hammer-push-wall", steps = 200, eval_every = 100, '
+        "eval_episodes = 1, width = 16, depth = 1, pretrain_episodes = 2, pretrain_epochs = 2, "
+        "learning_starts = 50, buffer_size = 1000, probe_states = 32 }\n"
+    )
+    env = {**os.environ, "FORGETTING_BENCH_CACHE": str(tmp_path / "cache")}
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "forgetting_bench.cli", "run", str(matrix), "--out", str(out),
+            "--executor", "ray", "--seed-batch", "2", "--no-progress"]  # fmt: skip
+    done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr
+    assert "2 ran, 0 already complete, 0 failed" in done.stdout
+    loaded, preset = load_matrix(str(matrix))
+    cells = loaded.cells(preset)
+    runs = [RunDirectory(out, cell.run_id) for cell in cells]
+    assert all(run.complete for run in runs)
+    assert [run.metrics()["step"].tolist() for run in runs] == [[0, 100, 200]] * 2
+    assert not runs[0].metrics()["kl_prior"].equals(runs[1].metrics()["kl_prior"])
