@@ -398,7 +398,7 @@ def _unstack_optimizer(stacked: torch.optim.Optimizer, k: int, member: torch.opt
         if batched not in stacked.state:
             continue
         member.state[own] = {
-            key: value.clone() if key == "step" else value[k].to(own.device).clone()
+            key: (value if key == "step" else value[k]).to(own.device, copy=True)
             for key, value in stacked.state[batched].items()
         }
 

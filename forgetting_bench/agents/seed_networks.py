@@ -8,7 +8,7 @@ once: inputs are ``(S, B, ...)``, each seed's batch through its own weights, wit
 products (``baddbmm``). Seed k of a stacked network computes exactly what network k computes
 alone (up to float rounding); no seed's output depends on another seed's weights or inputs.
 
-``stack(networks)`` builds one from S networks; ``unstack_into(k, network)`` writes seed k's
+The constructors stack S networks; ``unstack_into(k, network)`` writes seed k's
 weights back into a network of the original class (which then evaluates, saves and probes as
 any other); ``seed_parameters(k)`` are seed k's parameters as views, differentiable into the
 stack (what a regulariser written for one network is given through ``torch.func``).
@@ -16,6 +16,7 @@ stack (what a regulariser written for one network is given through ``torch.func`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -25,7 +26,7 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from forgetting_bench.agents.networks import MultiHeadActor, MultiHeadCritic
+from forgetting_bench.agents.networks import MultiHead, MultiHeadActor, MultiHeadCritic
 from forgetting_bench.errors import ConfigError
 
 SQUASH_EPS = 1e-6
@@ -132,6 +133,11 @@ class SeedMultiHead(nn.Module):
         super().__init__()
         self.linear, self.n_heads, self.out_dim = linear, n_heads, out_dim
 
+    @classmethod
+    def stack(cls, heads: Sequence[MultiHead]) -> SeedMultiHead:
+        linear = stack_layers([h.linear for h in heads])
+        return cls(linear, heads[0].n_heads, heads[0].out_dim)  # type: ignore[arg-type]
+
     def forward(self, latent: Tensor, one_hot: Tensor) -> Tensor:
         """``latent (S, B, in)``, ``one_hot (S, B, n_heads)`` -> ``(S, B, out_dim)``."""
         every = self.linear(latent).unflatten(-1, (self.n_heads, self.out_dim))
@@ -178,13 +184,6 @@ class SeedNetwork(nn.Module):
         for name, param in self.named_parameters():
             own[name].copy_(param[k])
 
-    @torch.no_grad()
-    def load_seed(self, k: int, network: nn.Module) -> None:
-        """The reverse of :meth:`unstack_into`: seed k's weights become ``network``'s."""
-        own = dict(network.named_parameters())
-        for name, param in self.named_parameters():
-            param[k].copy_(own[name])
-
 
 class SeedActor(SeedNetwork):
     """S CW actors (:class:`~forgetting_bench.agents.networks.MultiHeadActor`) as one."""
@@ -196,11 +195,7 @@ class SeedActor(SeedNetwork):
         self.n_seeds = len(actors)
         self.split = _Split(first.one_hot_start, first.n_heads, first.trunk_sees_one_hot)
         self.trunk = stack_sequential([actor.trunk for actor in actors])
-        self.heads = SeedMultiHead(
-            stack_layers([actor.heads.linear for actor in actors]),  # type: ignore[arg-type]
-            first.n_heads,
-            first.heads.out_dim,
-        )
+        self.heads = SeedMultiHead.stack([actor.heads for actor in actors])
 
     def dist_params(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """Pre-tanh mean and clamped log-std ``(S, B, A)`` at ``obs (S, B, obs_dim)``."""
@@ -216,25 +211,16 @@ class SeedActor(SeedNetwork):
         gaussian = mean + log_std.exp() * noise
         actions = torch.tanh(gaussian)
         # log N(gaussian; μ, σ) = −½ noise² − log σ − ½ log 2π, summed over action dimensions.
-        log_density = -0.5 * noise.square() - log_std - 0.5 * torch.log(torch.tensor(2 * torch.pi))
+        log_density = -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)
         correction = torch.log(1 - actions.square() + SQUASH_EPS)
         return actions, (log_density - correction).sum(dim=-1, keepdim=True)
-
-    def deterministic(self, obs: Tensor) -> Tensor:
-        """``tanh(μ)`` ``(S, B, A)``."""
-        return torch.tanh(self.dist_params(obs)[0])
 
 
 class _SeedQ(nn.Module):
     def __init__(self, q_networks: Sequence[nn.Module]) -> None:
         super().__init__()
         self.trunk = stack_sequential([q.trunk for q in q_networks])
-        heads = [q.heads for q in q_networks]
-        self.heads = SeedMultiHead(
-            stack_layers([h.linear for h in heads]),  # type: ignore[arg-type]
-            heads[0].n_heads,
-            heads[0].out_dim,
-        )
+        self.heads = SeedMultiHead.stack([q.heads for q in q_networks])
 
     def forward(self, x: Tensor, one_hot: Tensor) -> Tensor:
         return self.heads(self.trunk(x), one_hot)
