@@ -10,7 +10,8 @@ batched matrix products).
 
 Independence. Each seed's losses are computed from its own batch through its own weights, and
 the optimised loss is their *sum*: the gradient of seed k's weights is the gradient of seed k's
-loss alone. Adam is elementwise, so one Adam over the stacked weights is S Adams; the entropy
+loss alone. Adam is elementwise, so one Adam over the stacked weights, with a step count per
+seed (:class:`~forgetting_bench.agents.seed_adam.SeedAdam`), is S Adams; the entropy
 coefficients are a ``(S, 1)`` vector. Batches, action noise and random warm-up actions come
 from each member's own generators (its replay sampler and noise generator are seeded from the
 member's episode seed at each :meth:`learn`, its warm-up actions from its action space). Seed k
@@ -55,6 +56,7 @@ from torch import Tensor, nn
 from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
 from forgetting_bench.agents.networks import MultiHeadActor
 from forgetting_bench.agents.sac import RegularisedSAC
+from forgetting_bench.agents.seed_adam import SeedAdam, stack_adam, unstack_adam
 from forgetting_bench.agents.seed_networks import SeedActor, SeedCritic, SeedNetwork
 from forgetting_bench.errors import ConfigError
 from forgetting_bench.regularisers.base import Regulariser
@@ -302,11 +304,11 @@ class SeedBatchedSAC:
             self.actor.unstack_into(k, member.actor)
             self.critic.unstack_into(k, member.critic)
             self.critic_target.unstack_into(k, member.critic_target)
-            _unstack_optimizer(self.actor_optimizer, k, member.actor.optimizer)
-            _unstack_optimizer(self.critic_optimizer, k, member.critic.optimizer)
+            unstack_adam(self.actor_optimizer, k, member.actor.optimizer)
+            unstack_adam(self.critic_optimizer, k, member.critic.optimizer)
             if self.learns_alpha:
                 member.log_ent_coef.copy_(self.log_alpha[k])
-                _unstack_optimizer(self.alpha_optimizer, k, member.ent_coef_optimizer)
+                unstack_adam(self.alpha_optimizer, k, member.ent_coef_optimizer)
 
 
 class _Holder(nn.Module):
@@ -356,51 +358,11 @@ def _draw(buffer: ReplayBuffer, rng: np.random.Generator, n: int) -> np.ndarray:
 
 def _stack_optimizer(
     optimizers: Sequence[torch.optim.Optimizer], network: nn.Module, stacked: nn.Module
-) -> torch.optim.Optimizer:
-    """One optimiser of ``optimizers[0]``'s class and settings over ``stacked``'s parameters (in
-    the order ``optimizers[0]`` holds ``network``'s), with every member's state (Adam's moments
-    and step) stacked on the seed axis."""
-    first = optimizers[0]
+) -> SeedAdam:
+    """:func:`~forgetting_bench.agents.seed_adam.stack_adam` of the members' optimisers over
+    ``stacked``'s parameters, in the order ``optimizers[0]`` holds ``network``'s."""
     by_name = dict(stacked.named_parameters())
-    names = _names(network, first)
-    settings = dict(first.defaults)
-    if isinstance(first, torch.optim.Adam) and not settings.get("differentiable"):
-        # One kernel per tensor for the whole update (the same arithmetic as Adam's loop).
-        settings.update(foreach=None, fused=True)
-    optimizer = type(first)([by_name[name] for name in names], **settings)
-    states = [opt.state_dict()["state"] for opt in optimizers]
-    if not any(states):
-        return optimizer
-    if not all(len(state) == len(states[0]) for state in states):
-        raise ConfigError("the members' optimisers are at different points (some never stepped)")
-    state = {}
-    for index in states[0]:
-        entry = {}
-        for key, value in states[0][index].items():
-            values = [s[index][key] for s in states]
-            same_step = key == "step" and all(torch.equal(v, value) for v in values)
-            if key == "step" and not same_step:
-                raise ConfigError("the members' optimisers have taken different numbers of steps")
-            entry[key] = value.clone() if key == "step" else torch.stack(values)
-        state[index] = entry
-    saved = optimizer.state_dict()
-    saved["state"] = state
-    optimizer.load_state_dict(saved)
-    return optimizer
-
-
-@torch.no_grad()
-def _unstack_optimizer(stacked: torch.optim.Optimizer, k: int, member: torch.optim.Optimizer):
-    """Seed k's part of ``stacked``'s state into the member's optimiser (the parameters match
-    by position: :func:`_stack_optimizer` keeps the member's order)."""
-    for own, batched in zip(member.param_groups[0]["params"], stacked.param_groups[0]["params"],
-                            strict=True):  # fmt: skip
-        if batched not in stacked.state:
-            continue
-        member.state[own] = {
-            key: (value if key == "step" else value[k]).to(own.device, copy=True)
-            for key, value in stacked.state[batched].items()
-        }
+    return stack_adam(optimizers, [by_name[name] for name in _names(network, optimizers[0])])
 
 
 def _names(network: nn.Module, optimizer: torch.optim.Optimizer) -> list[str]:

@@ -14,6 +14,7 @@ from torch.distributions import normal
 from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
 from forgetting_bench.agents.networks import CWSACPolicy
 from forgetting_bench.agents.sac import RegularisedSAC
+from forgetting_bench.agents.seed_adam import stack_adam, unstack_adam
 from forgetting_bench.agents.seed_batched_sac import SeedBatchedSAC
 from forgetting_bench.agents.seed_networks import SeedActor, SeedCritic
 from forgetting_bench.agents.training_state import load_training_state, save_training_state
@@ -248,3 +249,29 @@ def test_batched_seeds_learn_as_separate_runs_do() -> None:
     assert min(separate + batched) > untrained / 4, (untrained, separate, batched)
     spread = np.sqrt(np.var(separate, ddof=1) / 4 + np.var(batched, ddof=1) / 4)
     assert abs(np.mean(separate) - np.mean(batched)) < 3 * spread + 0.05, (separate, batched)
+
+
+def test_seed_adam_steps_each_seed_as_its_own_adam_at_its_own_step() -> None:
+    """Two Adams that took 3 and 7 steps (π_pre's critics are fitted on different numbers of
+    batches per seed): stacked, one step moves each slice as its own Adam's step does."""
+    torch.manual_seed(0)
+    params = [torch.nn.Parameter(torch.randn(4, 3)) for _ in range(2)]
+    adams = [torch.optim.Adam([p], lr=1e-2) for p in params]
+    for adam, param, steps in zip(adams, params, (3, 7), strict=True):
+        for _ in range(steps):
+            param.grad = torch.randn_like(param)
+            adam.step()
+    stacked = torch.nn.Parameter(torch.stack([p.detach() for p in params]))
+    seed_adam = stack_adam(adams, [stacked])
+    grads = torch.randn(2, 4, 3)
+    stacked.grad = grads.clone()
+    seed_adam.step()
+    for k, (adam, param) in enumerate(zip(adams, params, strict=True)):
+        param.grad = grads[k].clone()
+        adam.step()
+        torch.testing.assert_close(stacked[k], param, atol=1e-7, rtol=1e-6)
+    fresh = torch.optim.Adam([torch.nn.Parameter(torch.zeros(4, 3))])
+    unstack_adam(seed_adam, 1, fresh)
+    (state,) = fresh.state.values()
+    assert float(state["step"]) == 8
+    torch.testing.assert_close(state["exp_avg"], adams[1].state[params[1]]["exp_avg"])
