@@ -12,15 +12,17 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 
 import torch
-from torch import nn
+from torch import Tensor, nn
+from torch.optim.adam import adam
 
 from forgetting_bench.errors import ConfigError
 
 
 class SeedAdam(torch.optim.Optimizer):
-    """``torch.optim.Adam``'s update (no AMSGrad, no decoupled weight decay) for parameters
-    ``(S, ...)``, with ``state["step"]`` a ``(S,)`` count per seed: seed k's slice moves as
-    seed k's own Adam would (the bias corrections in float64, as Adam's Python scalars)."""
+    """``torch.optim.Adam`` for parameters ``(S, ...)`` whose seeds count their steps apart:
+    ``state["step"]`` is ``(S,)``. Each seed's slice of each parameter is one tensor of
+    ``torch.optim.adam.adam`` (the functional Adam, fused), with its seed's step, so seed k moves
+    exactly as its own Adam would, in one fused call for all."""
 
     def __init__(
         self,
@@ -36,25 +38,41 @@ class SeedAdam(torch.optim.Optimizer):
     def step(self, closure: None = None) -> None:  # type: ignore[override]
         for group in self.param_groups:
             beta1, beta2 = group["betas"]
-            for param in group["params"]:
-                if param.grad is None:
-                    continue
-                grad = param.grad
-                if group["weight_decay"]:
-                    grad = grad.add(param, alpha=group["weight_decay"])
-                state = self.state[param]
-                if not state:
-                    state["step"] = torch.zeros(len(param), dtype=torch.float64)
-                    state["exp_avg"] = torch.zeros_like(param)
-                    state["exp_avg_sq"] = torch.zeros_like(param)
-                state["step"] += 1
-                state["exp_avg"].lerp_(grad, 1 - beta1)
-                state["exp_avg_sq"].mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-                step, shape = state["step"], (-1,) + (1,) * (param.dim() - 1)
-                step_size = (group["lr"] / (1 - beta1**step)).to(param).view(shape)
-                correction2 = (1 - beta2**step).sqrt().to(param).view(shape)
-                denom = (state["exp_avg_sq"].sqrt() / correction2).add_(group["eps"])
-                param.addcdiv_(state["exp_avg"] * step_size, denom, value=-1)
+            params, grads, exp_avgs, exp_avg_sqs, steps = self._slices(group)
+            if params:
+                adam(
+                    params, grads, exp_avgs, exp_avg_sqs, [], steps, fused=True, amsgrad=False,
+                    beta1=beta1, beta2=beta2, lr=group["lr"], weight_decay=group["weight_decay"],
+                    eps=group["eps"], maximize=False,
+                )  # fmt: skip
+
+    def _slices(self, group: dict) -> tuple[list[Tensor], ...]:
+        """Per seed, views of every parameter with a gradient, of its gradient, moments and
+        step: updated in place, they update the stack. Kept while the gradients are the same
+        tensors (``zero_grad(set_to_none=False)`` keeps them)."""
+        with_grad = [p for p in group["params"] if p.grad is not None]
+        key = [(id(p), id(p.grad)) for p in with_grad]
+        cached = group.get("_slices")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        columns: tuple[list[Tensor], ...] = ([], [], [], [], [])
+        for param in with_grad:
+            state = self.state[param]
+            if not state:
+                state["step"] = torch.zeros(len(param), device=param.device)
+                state["exp_avg"] = torch.zeros_like(param)
+                state["exp_avg_sq"] = torch.zeros_like(param)
+            tensors = (param, param.grad, state["exp_avg"], state["exp_avg_sq"], state["step"])
+            for column, tensor in zip(columns, tensors, strict=True):
+                column.extend(tensor.unbind())
+        group["_slices"] = (key, columns)
+        return columns
+
+    def state_dict(self) -> dict:  # the cached views are not state
+        state = super().state_dict()
+        for group in state["param_groups"]:
+            group.pop("_slices", None)
+        return state
 
 
 def stack_adam(
@@ -79,7 +97,7 @@ def stack_adam(
         if not any(state for state, _ in mine):
             continue
         steps = [float(state.get("step", 0)) for state, _ in mine]
-        stacked.state[param] = {"step": torch.tensor(steps, dtype=torch.float64)}
+        stacked.state[param] = {"step": torch.tensor(steps, device=param.device)}
         for key in ("exp_avg", "exp_avg_sq"):
             moments = [state.get(key, torch.zeros_like(own)) for state, own in mine]
             stacked.state[param][key] = torch.stack(moments).to(param)

@@ -185,7 +185,7 @@ class SeedBatchedSAC:
         elif self.learns_alpha:
             alpha = self.log_alpha.detach().exp().unsqueeze(1)
             alpha_loss = -(self.log_alpha.unsqueeze(1) * (log_prob + self.target_entropy).detach())
-            self.alpha_optimizer.zero_grad()
+            self.alpha_optimizer.zero_grad(set_to_none=False)
             alpha_loss.mean(dim=(1, 2)).sum().backward()
             self.alpha_optimizer.step()
             self._log("train/ent_coef_loss", alpha_loss.detach().mean(dim=(1, 2)))
@@ -203,7 +203,7 @@ class SeedBatchedSAC:
         current_q = self.critic(obs, actions)  # (S, B, n_critics)
         critic_loss = 0.5 * (current_q - target_q).square().mean(dim=1).sum(dim=-1)  # (S,)
         critic_loss = critic_loss + self._penalties("critic", self.critic, obs)
-        self.critic_optimizer.zero_grad()
+        self.critic_optimizer.zero_grad(set_to_none=False)
         critic_loss.sum().backward()
         self.critic_optimizer.step()
         self._log("train/critic_loss", critic_loss.detach())
@@ -211,7 +211,7 @@ class SeedBatchedSAC:
         min_q_pi = self.critic(obs, actions_pi).min(dim=-1, keepdim=True).values
         actor_loss = (alpha * log_prob - min_q_pi).mean(dim=(1, 2))
         actor_loss = actor_loss + self._penalties("actor", self.actor, obs)
-        self.actor_optimizer.zero_grad()
+        self.actor_optimizer.zero_grad(set_to_none=False)
         trainable = [p for p in self.actor.parameters() if p.requires_grad]
         actor_loss.sum().backward(inputs=trainable)
         self.actor_optimizer.step()
