@@ -1,7 +1,7 @@
 """Aggregate SAC throughput of S seeds trained as one batch, against separate SB3-based runs.
 
 Every configuration learns on the real ``main`` RoboticSequence (Meta-World, the four stitched
-tasks) with the CW network (4 x 256, multi-head) and SPEC §3.1's SAC settings (batch 128, one
+tasks; ``--sequence``) with the CW network (4 x 256, multi-head; ``--width``) and SPEC §3.1's SAC settings (batch 128, one
 gradient step per environment step). It is timed past ``learning_starts``, when every step is an
 environment step and a gradient step. All configurations run in fresh processes started by this
 one invocation, on the same cores, in rounds (every configuration once per round, so the
@@ -10,8 +10,9 @@ machine's drifts hit them alike); the median over rounds is reported.
 - ``separate 1``, ``separate 2``: the baseline, S separate unbatched runs (``RegularisedSAC``),
   single-threaded, one per core at once; on 2 cores their aggregate rate is ``separate 2``'s
   for every S >= 2 (and ``separate 1``'s for S = 1), against which the ratios are taken.
-- ``batched S, 1 x 2``: one process, S seeds as one :class:`SeedBatchedSAC`, 2 torch threads.
-- ``batched S, 2 x 1``: two processes at once, S/2 seeds each, one thread each.
+- ``batched S, 2 x 1``: two processes at once, S/2 seeds each as one :class:`SeedBatchedSAC`, one
+  torch thread each: what ``run --workers 2 --seed-batch S/2`` does (a cell's ``threads`` is 1).
+- ``batched S, 1 x 2``: one process, S seeds, 2 torch threads (S >= 8); ``batched 1, 1 x 1``.
 - with ``--cores 1``: ``batched S`` on one core (one process, one thread), against
   ``separate 1``.
 - on CUDA, when present: ``batched S, cuda``.
@@ -63,13 +64,14 @@ def worker(config: Config, rank: int, args: dict, barrier, results) -> None:
     torch.set_num_threads(config.threads)
 
     def member(seed: int) -> RegularisedSAC:
-        env = make_robotic_sequence("main")
+        env = make_robotic_sequence(args["sequence"])
         one_hot = env.one_hot_slice
         agent = RegularisedSAC(
             CWSACPolicy, env, seed=seed, device="cpu", learning_rate=1e-3, batch_size=128,
             buffer_size=args["buffer_size"], learning_starts=args["learning_starts"],
             gamma=0.99, tau=0.005, ent_coef="auto",
-            policy_kwargs=dict(one_hot_start=one_hot.start, n_heads=one_hot.stop - one_hot.start),
+            policy_kwargs=dict(one_hot_start=one_hot.start, n_heads=one_hot.stop - one_hot.start,
+                               width=args["width"]),
         )  # fmt: skip
         agent.set_logger(Logger(None, []))
         return agent
@@ -126,9 +128,12 @@ def configurations(seeds: list[int], cores: int, cuda: bool) -> list[Config]:
     else:
         configs.append(Config("separate 2", "separate", 2, 1, 1))
         for s in seeds:
-            configs.append(Config(f"batched {s}, 1 x 2", "batched", 1, s, 2))
-            if s >= 2 and s % 2 == 0:
+            if s == 1:
+                configs.append(Config("batched 1, 1 x 1", "batched", 1, 1, 1))
+            if s % 2 == 0:  # the runner's --workers 2 --seed-batch S/2 (a cell's threads: 1)
                 configs.append(Config(f"batched {s}, 2 x 1", "batched", 2, s // 2, 1))
+            if s >= 8:
+                configs.append(Config(f"batched {s}, 1 x 2", "batched", 1, s, 2))
     if cuda:
         configs += [Config(f"batched {s}, cuda", "batched", 1, s, 1, "cuda") for s in seeds]
     return configs
@@ -142,12 +147,14 @@ def main() -> None:
     parser.add_argument("--learning-starts", type=int, default=256)
     parser.add_argument("--buffer-size", type=int, default=100_000)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--width", type=int, default=256, help="the CW trunk's (depth 4)")
+    parser.add_argument("--sequence", default="main")
     parser.add_argument("--cores", type=int, choices=(1, 2), default=2)
     parser.add_argument("--out", type=Path, help="also write the results here (JSON)")
     args = parser.parse_args()
     settings = {
         "steps": args.steps, "warm_up": args.warm_up, "learning_starts": args.learning_starts,
-        "buffer_size": args.buffer_size,
+        "buffer_size": args.buffer_size, "width": args.width, "sequence": args.sequence,
     }  # fmt: skip
     configs = configurations(args.seeds, args.cores, torch.cuda.is_available())
     runs: dict[str, list[dict]] = {config.name: [] for config in configs}
