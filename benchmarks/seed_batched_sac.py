@@ -66,12 +66,13 @@ def worker(config: Config, rank: int, args: dict, barrier, results) -> None:
     def member(seed: int) -> RegularisedSAC:
         env = make_robotic_sequence(args["sequence"])
         one_hot = env.one_hot_slice
+        network = dict(one_hot_start=one_hot.start, n_heads=one_hot.stop - one_hot.start,
+                       width=args["width"])  # fmt: skip
         agent = RegularisedSAC(
             CWSACPolicy, env, seed=seed, device="cpu", learning_rate=1e-3, batch_size=128,
             buffer_size=args["buffer_size"], learning_starts=args["learning_starts"],
             gamma=0.99, tau=0.005, ent_coef="auto",
-            policy_kwargs=dict(one_hot_start=one_hot.start, n_heads=one_hot.stop - one_hot.start,
-                               width=args["width"]),
+            policy_kwargs=network,
         )  # fmt: skip
         agent.set_logger(Logger(None, []))
         return agent
