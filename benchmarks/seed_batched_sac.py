@@ -3,9 +3,10 @@
 Every configuration learns on the real ``main`` RoboticSequence (Meta-World, the four stitched
 tasks; ``--sequence``) with the CW network (4 x 256, multi-head; ``--width``) and SPEC §3.1's
 SAC settings (batch 128, one gradient step per environment step). It is timed past
-``learning_starts``, when every step is an environment step and a gradient step. All configurations run in fresh processes started by this
-one invocation, on the same cores, in rounds (every configuration once per round, so the
-machine's drifts hit them alike); the median over rounds is reported.
+``learning_starts``, when every step is an environment step and a gradient step. All
+configurations run in fresh processes started by this one invocation, on the same cores, in
+rounds (every configuration once per round, so the machine's drifts hit them alike); the median
+over rounds is reported.
 
 - ``separate 1``, ``separate 2``: the baseline, S separate unbatched runs (``RegularisedSAC``),
   single-threaded, one per core at once; on 2 cores their aggregate rate is ``separate 2``'s
