@@ -1,0 +1,97 @@
+"""Seed-batched against unbatched RoboticSequence cells: the same settings, run both ways.
+
+Reads two results directories — BATCHED (``run --seed-batch S``) and SEPARATE (the same matrix
+without it) — and, for every robotic method in both, per seed and as the mean over seeds with a
+90% bootstrap CI: the whole sequence's success (fraction of stages solved, FPC) and the fraction
+of episodes solving every stage, averaged over the evaluation points, and each stage's success
+on its own. Writes ``OUT/seed_batch_agreement.md`` (OUT defaults to BATCHED/analysis) and prints
+it; says which batched means fall outside the unbatched CI and the reverse.
+
+    python analysis/seed_batch_agreement.py BATCHED SEPARATE [OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from forgetting_bench.errors import ForgettingBenchError
+from forgetting_bench.metrics.bootstrap import bootstrap_ci
+from forgetting_bench.report.results import Results, load_results
+
+MEASURES = ("success", "all_solved", "stage0", "stage1")
+"""Metrics columns averaged over a run's evaluation points."""
+
+
+def per_seed(results: Results) -> pd.DataFrame:
+    """One row per robotic cell: method, seed and the mean of each measure over its curve."""
+    rows = []
+    for run in results.of("robotic").itertuples():
+        metrics = results.metrics(run.run_id)
+        means = {m: float(metrics[m].mean()) for m in MEASURES if m in metrics}
+        rows.append({"method": run.method, "seed": run.seed, **means})
+    return pd.DataFrame(rows)
+
+
+def interval(values: np.ndarray) -> tuple[float, float, float]:
+    ci = bootstrap_ci(values)
+    return float(ci.estimate), float(ci.low), float(ci.high)
+
+
+def compare(batched: pd.DataFrame, separate: pd.DataFrame) -> list[str]:
+    header = (
+        "| method | measure | batched (seeds) | separate (seeds) | per seed, batched − separate |"
+    )
+    lines = [header, "|---|---|---|---|---|"]
+    outside = []
+    for method in sorted(set(batched["method"]) & set(separate["method"])):
+        mine = batched[batched["method"] == method].set_index("seed").sort_index()
+        theirs = separate[separate["method"] == method].set_index("seed").sort_index()
+        shared = mine.index.intersection(theirs.index)
+        for measure in MEASURES:
+            if measure not in mine or measure not in theirs:
+                continue
+            b, s = interval(mine[measure].to_numpy()), interval(theirs[measure].to_numpy())
+            diffs = ", ".join(f"s{k}: {mine.at[k, measure] - theirs.at[k, measure]:+.2f}"
+                              for k in shared)  # fmt: skip
+            lines.append(f"| {method} | {measure} | {b[0]:.2f} [{b[1]:.2f}, {b[2]:.2f}] "
+                         f"({len(mine)}) | {s[0]:.2f} [{s[1]:.2f}, {s[2]:.2f}] ({len(theirs)}) "
+                         f"| {diffs} |")  # fmt: skip
+            if not s[1] <= b[0] <= s[2]:
+                outside.append(f"{method} {measure}: batched mean {b[0]:.2f} outside the "
+                               f"unbatched CI [{s[1]:.2f}, {s[2]:.2f}]")  # fmt: skip
+            if not b[1] <= s[0] <= b[2]:
+                outside.append(f"{method} {measure}: unbatched mean {s[0]:.2f} outside the "
+                               f"batched CI [{b[1]:.2f}, {b[2]:.2f}]")  # fmt: skip
+    return [*lines, "", *(f"- {line}" for line in outside or ["every mean lies in the other's CI"])]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("batched", type=Path)
+    parser.add_argument("separate", type=Path)
+    parser.add_argument("out", type=Path, nargs="?")
+    args = parser.parse_args()
+    try:
+        batched, separate = load_results(args.batched), load_results(args.separate)
+    except ForgettingBenchError as error:
+        sys.exit(f"error: {error}")
+    lines = [
+        "# Seed-batched against unbatched cells",
+        "",
+        "Means over each run's evaluation points; mean over seeds [90% bootstrap CI].",
+        "",
+        *compare(per_seed(batched), per_seed(separate)),
+    ]
+    out = args.out or args.batched / "analysis"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "seed_batch_agreement.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
