@@ -83,10 +83,22 @@ def test_a_stacked_network_computes_what_each_network_computes_alone() -> None:
     assert views["trunk.0.weight"].data_ptr() == actor.trunk[0].weight[1].data_ptr()
 
 
-def test_one_batched_gradient_step_is_sb3_sac_s_step_for_every_seed(monkeypatch) -> None:
+def retaining(seed: int) -> RegularisedSAC:
+    """A member fine-tuning with every kind of actor regulariser, started on random states."""
+    m = member(seed, [L2(2.0), EWC(100.0, n_states=64), BehaviouralCloning(1.0, batch_size=16),
+                      KLToPrior(0.5)])  # fmt: skip
+    states = torch.rand(200, 4) * 2 - 1
+    states[:, 2:] = torch.eye(2)[torch.randint(2, (200,))]
+    m.start_finetuning(PretrainData(states))
+    return m
+
+
+@pytest.mark.parametrize("make", [member, retaining], ids=["plain", "regularised"])
+def test_one_batched_gradient_step_is_sb3_sac_s_step_for_every_seed(make, monkeypatch) -> None:
     """The batched step against ``RegularisedSAC.train(1)`` (SB3's ``SAC.train``) of each
-    member, given the batch and the noise the batched step drew."""
-    members = [member(seed) for seed in (0, 1, 2)]
+    member, given the batch and the noise the batched step drew, and (regularised) BC's
+    memory batch drawn again."""
+    members = [make(seed) for seed in (0, 1, 2)]
     batch = SeedBatchedSAC(members)
     batch.learn(101, [10, 11, 12], first=True)  # fills the buffers; one gradient step at 101
     drawn, noises = [], []
@@ -96,9 +108,12 @@ def test_one_batched_gradient_step_is_sb3_sac_s_step_for_every_seed(monkeypatch)
         batch, "_standard_normal", lambda n: noises.append(normal_noise(n)) or noises[-1]
     )
     batch.sync()  # the members hold the state of the batch after its first step
+    saved = [[reg.state_dict() for reg in m.regularisers] for m in members]
     batch._train()
     obs, actions, next_obs, rewards, dones = drawn[0]
     for k, m in enumerate(members):
+        for reg, state in zip(m.regularisers, saved[k], strict=True):
+            reg.load_state_dict(state)
         samples = ReplayBufferSamples(obs[k], actions[k], next_obs[k], dones[k], rewards[k])
         monkeypatch.setattr(m.replay_buffer, "sample", lambda *_, s=samples, **__: s)
         queue = [noise[k] for noise in noises]
@@ -159,14 +174,7 @@ def test_each_seed_s_regularisers_penalise_its_own_slice() -> None:
     """Every kind of actor regulariser, started by each member on its π_pre: the batched
     penalty of seed k is member k's penalty of its own weights, and its gradient reaches
     seed k's weights only."""
-    members = []
-    for seed in (0, 1):
-        m = member(seed, [L2(2.0), EWC(100.0, n_states=64), BehaviouralCloning(1.0, batch_size=16),
-                          KLToPrior(0.5)])  # fmt: skip
-        states = torch.rand(200, 4) * 2 - 1
-        states[:, 2:] = torch.eye(2)[torch.randint(2, (200,))]
-        m.start_finetuning(PretrainData(states))
-        members.append(m)
+    members = [retaining(seed) for seed in (0, 1)]
     batch = SeedBatchedSAC(members)
     with torch.no_grad():  # move the batch away from the anchors, differently per seed
         for param in batch.actor.parameters():
