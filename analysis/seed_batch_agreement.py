@@ -1,13 +1,14 @@
 """Seed-batched against unbatched RoboticSequence cells: the same settings, run both ways.
 
-Reads two results directories — BATCHED (``run --seed-batch S``) and SEPARATE (the same matrix
-without it) — and, for every robotic method in both, per seed and as the mean over seeds with a
-90% bootstrap CI: the whole sequence's success (fraction of stages solved, FPC) and the fraction
-of episodes solving every stage, averaged over the evaluation points, and each stage's success
-on its own. Writes ``OUT/seed_batch_agreement.md`` (OUT defaults to BATCHED/analysis) and prints
-it; says which batched means fall outside the unbatched CI and the reverse.
+Reads results directories — BATCHED (``run --seed-batch S``) and SEPARATE (one or more: the
+same matrix without it) — and, for every robotic method in both, per seed and as the mean over
+seeds with a 90% bootstrap CI: the whole sequence's success (fraction of stages solved, FPC) and
+the fraction of episodes solving every stage, averaged over the evaluation points, and each
+stage's success on its own. Writes ``OUT/seed_batch_agreement.md`` (``--out``, default
+BATCHED/analysis) and prints it; says which batched means fall outside the unbatched CI and the
+reverse.
 
-    python analysis/seed_batch_agreement.py BATCHED SEPARATE [OUT]
+    python analysis/seed_batch_agreement.py BATCHED SEPARATE [SEPARATE ...] [--out OUT]
 """
 
 from __future__ import annotations
@@ -73,11 +74,12 @@ def compare(batched: pd.DataFrame, separate: pd.DataFrame) -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("batched", type=Path)
-    parser.add_argument("separate", type=Path)
-    parser.add_argument("out", type=Path, nargs="?")
+    parser.add_argument("separate", type=Path, nargs="+")
+    parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     try:
-        batched, separate = load_results(args.batched), load_results(args.separate)
+        batched = per_seed(load_results(args.batched))
+        separate = pd.concat([per_seed(load_results(path)) for path in args.separate])
     except ForgettingBenchError as error:
         sys.exit(f"error: {error}")
     lines = [
@@ -85,7 +87,7 @@ def main() -> None:
         "",
         "Means over each run's evaluation points; mean over seeds [90% bootstrap CI].",
         "",
-        *compare(per_seed(batched), per_seed(separate)),
+        *compare(batched, separate),
     ]
     out = args.out or args.batched / "analysis"
     out.mkdir(parents=True, exist_ok=True)

@@ -5,8 +5,8 @@ tasks; ``--sequence``) with the CW network (4 x 256, multi-head; ``--width``) an
 SAC settings (batch 128, one gradient step per environment step). It is timed past
 ``learning_starts``, when every step is an environment step and a gradient step. All
 configurations run in fresh processes started by this one invocation, on the same cores, in
-rounds (every configuration once per round, so the machine's drifts hit them alike); the median
-over rounds is reported.
+rounds (every configuration once per round, so the machine's drifts hit them alike); reported:
+the median over rounds, of the rates and of the ratios taken within each round.
 
 - ``separate 1``, ``separate 2``: the baseline, S separate unbatched runs (``RegularisedSAC``),
   single-threaded, one per core at once; on 2 cores their aggregate rate is ``separate 2``'s
@@ -20,7 +20,8 @@ over rounds is reported.
 
 Reported: aggregate environment steps per second (all seeds), its ratio to ``separate``, and
 memory: the processes' peak resident set per seed (replay buffers of ``--buffer-size``
-transitions included).
+transitions included). First, what bounds the gain: one core's GFLOP/s of a layer's matrix
+product at SAC's batch, at 8 times the rows, and as 8 stacked products (:func:`matmul_rates`).
 
     python benchmarks/seed_batched_sac.py [--seeds 1 2 4 8 16] [--steps 100] [--rounds 3]
 """
@@ -123,6 +124,36 @@ def measure(config: Config, args: dict) -> dict:
     }
 
 
+def matmul_rates(width: int, rounds: int = 5) -> dict[str, float]:
+    """Single-threaded GFLOP/s of the products a ``width``-wide layer makes, at SAC's batch
+    (128 rows), at 1,024 rows, and 8 x 128 as one batched product (``bmm``), interleaved over
+    ``rounds`` (median): whether a larger batch uses a core better, which bounds what stacking
+    seeds can gain."""
+    torch.set_num_threads(1)
+    w = torch.randn(width, width)
+    products = {
+        "mm 128 rows": (torch.randn(128, width), 2 * 128 * width * width),
+        "mm 1024 rows": (torch.randn(1024, width), 2 * 1024 * width * width),
+    }
+    stacked, weights = torch.randn(8, 128, width), torch.randn(8, width, width)
+    rates: dict[str, list[float]] = {name: [] for name in [*products, "bmm 8 x 128 rows"]}
+    for _ in range(rounds):
+        for name, (x, flops) in products.items():
+            rates[name].append(_gflops(lambda x=x: x @ w.T, flops))
+        flops = 2 * 8 * 128 * width * width
+        rates["bmm 8 x 128 rows"].append(_gflops(lambda: torch.bmm(stacked, weights), flops))
+    return {name: statistics.median(values) for name, values in rates.items()}
+
+
+def _gflops(product, flops: int, repeats: int = 20) -> float:
+    for _ in range(3):
+        product()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        product()
+    return flops * repeats / (time.perf_counter() - start) / 1e9
+
+
 def configurations(seeds: list[int], cores: int, cuda: bool) -> list[Config]:
     configs = [Config("separate 1", "separate", 1, 1, 1)]
     if cores == 1:
@@ -158,6 +189,8 @@ def main() -> None:
         "steps": args.steps, "warm_up": args.warm_up, "learning_starts": args.learning_starts,
         "buffer_size": args.buffer_size, "width": args.width, "sequence": args.sequence,
     }  # fmt: skip
+    matmul = matmul_rates(args.width)
+    print("one core, GFLOP/s:", {name: round(rate, 1) for name, rate in matmul.items()})
     configs = configurations(args.seeds, args.cores, torch.cuda.is_available())
     runs: dict[str, list[dict]] = {config.name: [] for config in configs}
     for round_ in range(args.rounds):
@@ -165,16 +198,16 @@ def main() -> None:
             runs[config.name].append(measure(config, settings))
             print(f"round {round_ + 1}: {config.name}: {runs[config.name][-1]}", flush=True)
     rows = []
-    rates = {
-        name: statistics.median(run["steps_per_s"] for run in done) for name, done in runs.items()
-    }
+    rates = {name: [run["steps_per_s"] for run in done] for name, done in runs.items()}
     for config in configs:
-        rate = rates[config.name]
-        # S separate runs on these cores: min(S, cores) at once.
+        # S separate runs on these cores: min(S, cores) at once; the ratio is taken within each
+        # round (the machine's speed drifts between rounds), then its median.
         base = rates[f"separate {min(config.seeds, args.cores)}"]
+        ratios = [mine / theirs for mine, theirs in zip(rates[config.name], base, strict=True)]
         memory = statistics.median(run["mib_per_seed"] for run in runs[config.name])
-        rows.append({**asdict(config), "seeds": config.seeds, "steps_per_s": rate,
-                     "ratio": rate / base, "mib_per_seed": memory})  # fmt: skip
+        rows.append({**asdict(config), "seeds": config.seeds,
+                     "steps_per_s": statistics.median(rates[config.name]),
+                     "ratio": statistics.median(ratios), "mib_per_seed": memory})  # fmt: skip
     print(f"\n{'configuration':<22} {'seeds':>5} {'steps/s':>8} {'ratio':>6} {'MiB/seed':>9}")
     for row in rows:
         print(f"{row['name']:<22} {row['seeds']:>5} {row['steps_per_s']:>8.1f} "
@@ -182,7 +215,8 @@ def main() -> None:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"settings": settings, "rounds": args.rounds,
-                                        "rows": rows, "runs": runs}, indent=1))  # fmt: skip
+                                        "matmul_gflops": matmul, "rows": rows, "runs": runs},
+                                       indent=1))  # fmt: skip
 
 
 if __name__ == "__main__":
