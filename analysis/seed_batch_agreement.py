@@ -26,6 +26,8 @@ from forgetting_bench.report.results import Results, load_results
 
 MEASURES = ("success", "all_solved", "stage0", "stage1")
 """Metrics columns averaged over a run's evaluation points."""
+TOLERANCE = 1e-9
+"""A mean equal to a bound (a CI of width 0 included) is inside it, whatever the rounding."""
 
 
 def per_seed(results: Results) -> pd.DataFrame:
@@ -62,10 +64,10 @@ def compare(batched: pd.DataFrame, separate: pd.DataFrame) -> list[str]:
             lines.append(f"| {method} | {measure} | {b[0]:.2f} [{b[1]:.2f}, {b[2]:.2f}] "
                          f"({len(mine)}) | {s[0]:.2f} [{s[1]:.2f}, {s[2]:.2f}] ({len(theirs)}) "
                          f"| {diffs} |")  # fmt: skip
-            if not s[1] <= b[0] <= s[2]:
+            if not s[1] - TOLERANCE <= b[0] <= s[2] + TOLERANCE:
                 outside.append(f"{method} {measure}: batched mean {b[0]:.2f} outside the "
                                f"unbatched CI [{s[1]:.2f}, {s[2]:.2f}]")  # fmt: skip
-            if not b[1] <= s[0] <= b[2]:
+            if not b[1] - TOLERANCE <= s[0] <= b[2] + TOLERANCE:
                 outside.append(f"{method} {measure}: unbatched mean {s[0]:.2f} outside the "
                                f"batched CI [{b[1]:.2f}, {b[2]:.2f}]")  # fmt: skip
     return [*lines, "", *(f"- {line}" for line in outside or ["every mean lies in the other's CI"])]
