@@ -8,10 +8,15 @@ policy path for ``target="actor"`` (:class:`~forgetting_bench.regularisers.funct
 the features extractor the policy uses, ``mlp_extractor.policy_net``, ``action_net``,
 ``log_std``), the value path for ``"critic"`` (``SB3ValuePath``). The penalties are added to
 PPO's total loss. A regulariser with ``replaces_entropy`` (KL-to-prior, VPT style) replaces the
-entropy bonus: the loss is then ``L_clip + vf_coef·L_vf + penalties``.
+entropy bonus: the loss is then ``L_clip + vf_coef·L_vf + penalties``. With a policy that holds
+actions over several steps (:class:`~forgetting_bench.agents.gas.GASPolicy`), the clipped
+surrogate, the entropy bonus, the advantages' normalisation and the clip fraction and KL statistics
+are taken over the steps whose action was taken (its ``decisions``); the value loss over all.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -20,6 +25,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
+from forgetting_bench.agents.gas import GASPolicy
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
 from forgetting_bench.regularisers.base import Regulariser
 from forgetting_bench.regularisers.functional import SB3PolicyPath, SB3ValuePath
@@ -50,6 +56,14 @@ class RegularisedPPO(RegularisedAlgorithm, PPO):
             )
             for reg in self.regularisers
         }
+
+    def _mean_over(self, observations: dict[str, th.Tensor] | th.Tensor) -> Any:
+        """The mean over the samples that carry a policy gradient: all of them, or, for a
+        :class:`GASPolicy`, its decision steps (0 where a minibatch has none)."""
+        if not isinstance(self.policy, GASPolicy):
+            return th.mean
+        weights = self.policy.decisions(observations).float()  # type: ignore[arg-type]
+        return lambda x: (x * weights).sum() / weights.sum().clamp(min=1.0)
 
     def train(self) -> None:
         """
@@ -87,11 +101,16 @@ class RegularisedPPO(RegularisedAlgorithm, PPO):
                     rollout_data.observations, actions
                 )
                 values = values.reshape(rollout_data.returns.shape)  # [fb] RND: (n, 2)
+                mean = self._mean_over(rollout_data.observations)  # [fb] decision steps
                 # Normalize advantage
                 advantages = rollout_data.advantages
                 # Normalization does not make sense if mini batchsize == 1, see GH issue #325
                 if self.normalize_advantage and len(advantages) > 1:
-                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                    if mean is th.mean:  # [fb]
+                        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                    else:  # [fb] over the decision steps
+                        centred = advantages - mean(advantages)  # [fb]
+                        advantages = centred / (mean(centred**2).sqrt() + 1e-8)  # [fb]
 
                 # ratio between old and new policy, should be one at the first iteration
                 ratio = th.exp(log_prob - rollout_data.old_log_prob)
@@ -99,11 +118,11 @@ class RegularisedPPO(RegularisedAlgorithm, PPO):
                 # clipped surrogate loss
                 policy_loss_1 = advantages * ratio
                 policy_loss_2 = advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range)
-                policy_loss = -th.min(policy_loss_1, policy_loss_2).mean()
+                policy_loss = -mean(th.min(policy_loss_1, policy_loss_2))  # [fb]
 
                 # Logging
                 pg_losses.append(policy_loss.item())
-                clip_fraction = th.mean((th.abs(ratio - 1) > clip_range).float()).item()
+                clip_fraction = mean((th.abs(ratio - 1) > clip_range).float()).item()  # [fb]
                 clip_fractions.append(clip_fraction)
 
                 if self.clip_range_vf is None:
@@ -122,9 +141,9 @@ class RegularisedPPO(RegularisedAlgorithm, PPO):
                 # Entropy loss favor exploration
                 if entropy is None:
                     # Approximate entropy when no analytical form
-                    entropy_loss = -th.mean(-log_prob)
+                    entropy_loss = -mean(-log_prob)  # [fb]
                 else:
-                    entropy_loss = -th.mean(entropy)
+                    entropy_loss = -mean(entropy)  # [fb]
 
                 entropy_losses.append(entropy_loss.item())
 
@@ -141,7 +160,7 @@ class RegularisedPPO(RegularisedAlgorithm, PPO):
                 # and Schulman blog: http://joschu.net/blog/kl-approx.html
                 with th.no_grad():
                     log_ratio = log_prob - rollout_data.old_log_prob
-                    approx_kl_div = th.mean((th.exp(log_ratio) - 1) - log_ratio).cpu().numpy()
+                    approx_kl_div = mean((th.exp(log_ratio) - 1) - log_ratio).cpu().numpy()  # [fb]
                     approx_kl_divs.append(approx_kl_div)
 
                 if self.target_kl is not None and approx_kl_div > 1.5 * self.target_kl:

@@ -1,0 +1,168 @@
+"""GAS on Stable-Baselines3 PPO (SPEC §3.5; issue 17): one policy over the finest action level,
+its coarser levels pooled from it, acting at the level the environment says.
+
+The environment is wrapped in :class:`~forgetting_bench.gas.env.GrowingActions`: its
+observations are dicts of the environment's ``observation``, the ``level`` of the current
+decision, ``decide`` (1 where the policy's action is taken, 0 where an action is being held) and,
+for an environment with ``action_masks()``, its ``mask`` of valid fine actions.
+
+:class:`GASPolicy` is SB3's ``ActorCriticPolicy`` whose networks see the ``observation`` alone
+(:class:`ObservationExtractor`) and whose action distribution is :class:`PooledCategorical`: the
+action net gives logits over each part's finest actions, and at level ℓ the distribution is the
+pooled one, ``W_ℓ · softmax(logits)``, placed on the fine indices of level ℓ's actions (every
+other fine index has probability 0: level masking), restricted to the environment's valid
+actions and renormalised. It has no parameter beyond the finest level's. PPO
+(:class:`~forgetting_bench.agents.ppo.RegularisedPPO`) takes the policy gradient, the entropy
+bonus and the statistics of both on the decision steps only (:meth:`GASPolicy.decisions`); the
+value function learns on every step. :class:`GrowthCallback` sets the environments' mixture over
+levels from a schedule (:mod:`forgetting_bench.gas.schedules`) before every rollout.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import MultiCategoricalDistribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch.distributions import Categorical
+
+from forgetting_bench.gas.env import DECIDE, LEVEL, MASK, OBSERVATION
+from forgetting_bench.gas.levels import Levels
+from forgetting_bench.gas.schedules import Schedule, frontier_mixture
+
+
+def pooling_operator(levels: Levels) -> list[th.Tensor]:
+    """Per part, ``(L, n_L, n_L)``: level ℓ's distribution over fine indices is
+    ``operator[ℓ] @ p`` for the finest distribution ``p``; row ``embed_ℓ(c)`` of
+    ``operator[ℓ]`` is ``W_ℓ[c]``, the other rows are 0."""
+    operators = []
+    for part in levels.parts:
+        op = np.zeros((levels.levels, part.finest, part.finest))
+        for level in range(levels.levels):
+            op[level, part.embed(level)] = part.pool(level)
+        operators.append(th.as_tensor(op, dtype=th.float32))
+    return operators
+
+
+class PooledCategorical(MultiCategoricalDistribution):
+    """One categorical per part over its finest actions, at a level per sample: level ℓ's
+    probabilities are pooled from the fine ones (module docstring)."""
+
+    def __init__(self, operators: list[th.Tensor]) -> None:
+        super().__init__([int(op.shape[-1]) for op in operators])
+        self.operators = operators
+
+    def proba_distribution(  # type: ignore[override]
+        self, action_logits: th.Tensor, level: th.Tensor, mask: th.Tensor | None = None
+    ) -> PooledCategorical:
+        """``action_logits`` ``(B, Σ n_L)``; ``level`` ``(B,)``; ``mask`` ``(B, Σ n_L)``, the
+        valid fine actions (``None``: all)."""
+        logits = th.split(action_logits, list(self.action_dims), dim=1)
+        masks = (None,) * len(logits) if mask is None else th.split(mask, self.action_dims, dim=1)
+        rows = th.arange(len(level), device=level.device)
+        self.distribution = []
+        for part_logits, op, part_mask in zip(logits, self.operators, masks, strict=True):
+            fine = th.softmax(part_logits, dim=1)
+            probs = th.einsum("lgf,bf->blg", op.to(fine.device), fine)[rows, level]
+            if part_mask is not None:
+                probs = probs * part_mask
+            self.distribution.append(Categorical(probs=probs))
+        return self
+
+
+class ObservationExtractor(BaseFeaturesExtractor):
+    """The environment's ``observation``, flattened: the networks see neither the level nor the
+    decision flag (GAS's levels add no parameters)."""
+
+    def __init__(self, observation_space: spaces.Dict) -> None:
+        super().__init__(observation_space, spaces.flatdim(observation_space[OBSERVATION]))
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+        return th.flatten(observations[OBSERVATION], start_dim=1).float()
+
+
+class GASPolicy(ActorCriticPolicy):
+    """SB3's actor-critic over a growing action space (module docstring).
+
+    :param levels: the action levels (the action space is ``levels.space``).
+    :param args: SB3's ``ActorCriticPolicy`` (its features extractor is
+        :class:`ObservationExtractor`).
+    """
+
+    def __init__(self, *args: Any, levels: Levels, **kwargs: Any) -> None:
+        self.levels = levels
+        kwargs.setdefault("features_extractor_class", ObservationExtractor)
+        super().__init__(*args, **kwargs)
+        if self.action_space != levels.space:
+            raise ValueError(f"action space {self.action_space} is not the levels' {levels.space}")
+        self.action_dist = PooledCategorical(pooling_operator(levels))
+
+    def _latents(self, obs: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
+        features = self.extract_features(obs)
+        if self.share_features_extractor:
+            return self.mlp_extractor(features)
+        pi_features, vf_features = features
+        return (
+            self.mlp_extractor.forward_actor(pi_features),
+            self.mlp_extractor.forward_critic(vf_features),
+        )
+
+    def _distribution(self, obs: dict[str, th.Tensor], latent_pi: th.Tensor) -> PooledCategorical:
+        mask = obs.get(MASK)
+        return self.action_dist.proba_distribution(
+            self.action_net(latent_pi),
+            obs[LEVEL].reshape(-1).long(),
+            None if mask is None else mask.float(),
+        )
+
+    def forward(  # type: ignore[override]
+        self, obs: dict[str, th.Tensor], deterministic: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        latent_pi, latent_vf = self._latents(obs)
+        distribution = self._distribution(obs, latent_pi)
+        actions = distribution.get_actions(deterministic=deterministic)
+        return actions, self.value_net(latent_vf), distribution.log_prob(actions)
+
+    def evaluate_actions(  # type: ignore[override]
+        self, obs: dict[str, th.Tensor], actions: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        latent_pi, latent_vf = self._latents(obs)
+        distribution = self._distribution(obs, latent_pi)
+        return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
+
+    def get_distribution(self, obs: dict[str, th.Tensor]) -> PooledCategorical:  # type: ignore[override]
+        features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
+        return self._distribution(obs, self.mlp_extractor.forward_actor(features))
+
+    @staticmethod
+    def decisions(obs: dict[str, th.Tensor]) -> th.Tensor:
+        """``(B,)`` bool: the samples whose action was taken (not held)."""
+        return obs[DECIDE].reshape(-1) > 0.5
+
+
+class GrowthCallback(BaseCallback):
+    """Before every rollout, the mixture over levels from ``schedule`` (given the step count and
+    the returns of the episodes ended so far, from SB3's ``Monitor``) is set on every
+    environment, and logged: ``gas/frontier`` and ``gas/level<ℓ>``, each level's mass."""
+
+    def __init__(self, schedule: Schedule) -> None:
+        super().__init__()
+        self.schedule = schedule
+        self.returns: list[float] = []
+
+    def _on_step(self) -> bool:
+        self.returns += [info["episode"]["r"] for info in self.locals["infos"] if "episode" in info]
+        return True
+
+    def _on_rollout_start(self) -> None:
+        frontier = self.schedule.frontier(self.num_timesteps, self.returns)
+        mixture = frontier_mixture(frontier, self.schedule.levels, self.schedule.keep)
+        self.training_env.env_method("set_mixture", mixture)
+        self.logger.record("gas/frontier", frontier)
+        for level, mass in enumerate(mixture):
+            self.logger.record(f"gas/level{level}", mass)
