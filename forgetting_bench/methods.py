@@ -102,6 +102,10 @@ class Method:
     memory: int | None = None
     """Episodic memory: the default number of pre-training transitions kept in a protected part
     of the replay buffer (parameter ``memory_size``); None for none. Off-policy agents only."""
+    listed_only: bool = False
+    """Only testbeds that list it in their ``methods`` run it (its agent is theirs: GAS acts in
+    a growing action space that the testbed discretises); a testbed that runs every method
+    does not."""
     train_last: int | None = None
     """Adapter-style fine-tuning (VPT, SPEC §3.4): the default number of the actor's layers,
     counted from its output, that learn (parameter ``train_last``), the earlier ones frozen at
@@ -268,6 +272,31 @@ VPT_FINETUNE_LAST = Method(
     regularisers=(VPT_KL,),
     train_last=2,
 )
+
+GAS = Method(
+    "GAS (Farquhar et al., ICML 2020): a growing action space, from coarse to fine in space "
+    "and time, one policy parameterised at the finest level",
+    start="scratch",
+    listed_only=True,
+    options=(
+        Parameter(
+            "schedule", Literal["linear", "triggered", "pbt"], "linear",
+            "how the frontier (the finest level acted at) moves: linearly over grow_until of "
+            "the steps, one level each time the mean return reaches threshold, or mutated by "
+            "population-based training (Ray Tune's PBT)",
+        ),
+        Parameter("grow_until", float, 0.5,
+                  "linear: the fraction of the steps at which the frontier reaches the finest "
+                  "level"),
+        Parameter("keep", float, 0.0,
+                  "the mixture's mass kept on the coarsest level (0: growing leaves it)"),
+        Parameter("threshold", float, 0.5,
+                  "triggered: the mean return of the last window episodes that grows a level"),
+        Parameter("window", int, 20, "triggered: episodes per mean, and at least per level"),
+        Parameter("population", int, 4, "pbt: the trials of the population"),
+    ),
+)  # fmt: skip
+
 FINETUNE_LAST = Method(
     "fine-tune the actor's last layers only, the earlier ones frozen at π_pre; no regulariser",
     train_last=2,
@@ -276,6 +305,7 @@ FINETUNE_LAST = Method(
 METHODS = {
     "finetune": FINETUNE, "scratch": SCRATCH, "l2": L2, "em": EPISODIC_MEMORY, "ptgm": PTGM,
     "vpt-kl": VPT_FINETUNE, "vpt-kl-last": VPT_FINETUNE_LAST, "finetune-last": FINETUNE_LAST,
+    "gas": GAS,
 }  # fmt: skip
 """The built-in methods beside those of the regularisers (:data:`forgetting_bench.registry.methods`
 reads this; a new one is added here)."""

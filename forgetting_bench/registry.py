@@ -209,6 +209,7 @@ testbeds: Registry[Any] = Registry(
         "babyai": "forgetting_bench.testbeds.babyai.testbed:TESTBED",
         "montezuma": "forgetting_bench.testbeds.montezuma.testbed:TESTBED",
         "nethack": "forgetting_bench.testbeds.nethack.testbed:TESTBED",
+        "gas": "forgetting_bench.testbeds.gas.testbed:TESTBED",
     },
 )
 """Testbeds (:class:`~forgetting_bench.testbeds.Testbed`)."""

@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
+from stable_baselines3.common.callbacks import BaseCallback
 from torch import Tensor, nn
 
 from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
@@ -140,17 +141,25 @@ class AgentFamily(ABC):
         return dict(kwargs)
 
     def learn(
-        self, agent: RegularisedAlgorithm, steps: int, episode_seed: int, first: bool
+        self,
+        agent: RegularisedAlgorithm,
+        steps: int,
+        episode_seed: int,
+        first: bool,
+        callback: BaseCallback | None = None,
     ) -> None:
         """``steps`` more environment steps, from a new episode seeded ``episode_seed`` (so a
         run resumed from a checkpoint between two chunks equals an uninterrupted one); the
-        first chunk starts fine-tuning's own step count."""
+        first chunk starts fine-tuning's own step count. ``callback``: SB3's, for this
+        chunk."""
         agent.env.seed(episode_seed)
         agent._last_obs = None  # SB3 resets (with that seed) when learn() begins
-        self._learn(agent, steps, first)
+        self._learn(agent, steps, first, callback)
 
-    def _learn(self, agent: RegularisedAlgorithm, steps: int, first: bool) -> None:
-        agent.learn(steps, reset_num_timesteps=first)
+    def _learn(
+        self, agent: RegularisedAlgorithm, steps: int, first: bool, callback: BaseCallback | None
+    ) -> None:
+        agent.learn(steps, reset_num_timesteps=first, callback=callback)
 
     def save(self, agent: RegularisedAlgorithm, directory: Path) -> None:
         save_training_state(agent, directory)
@@ -254,12 +263,14 @@ class PPOFamily(AgentFamily):
                 f"Gaussian (SAC's); {name!r}'s policy is not one: use bc or kl"
             )
 
-    def _learn(self, agent: RegularisedAlgorithm, steps: int, first: bool) -> None:
+    def _learn(
+        self, agent: RegularisedAlgorithm, steps: int, first: bool, callback: BaseCallback | None
+    ) -> None:
         # SB3 writes a rollout's training values with the next rollout's step, so the last
         # rollout of a chunk would be logged twice at the chunk's step (once by SB3 at the
         # chunk's end, once by the next chunk); instead SB3's log is written once a chunk, at
         # its end, with the chunk's last training values.
-        agent.learn(steps, reset_num_timesteps=first, log_interval=None)
+        agent.learn(steps, reset_num_timesteps=first, log_interval=None, callback=callback)
         agent.dump_logs()  # type: ignore[attr-defined]
 
     def policy_network(self, policy: Any) -> nn.Module:

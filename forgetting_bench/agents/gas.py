@@ -29,6 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.distributions import MultiCategoricalDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.vec_env import VecEnv
 from torch.distributions import Categorical
 
 from forgetting_bench.gas.env import DECIDE, LEVEL, MASK, OBSERVATION
@@ -154,15 +155,24 @@ class GrowthCallback(BaseCallback):
         super().__init__()
         self.schedule = schedule
         self.returns: list[float] = []
+        self.frontier = float("nan")
+        """The frontier set last (NaN before the first rollout)."""
 
     def _on_step(self) -> bool:
         self.returns += [info["episode"]["r"] for info in self.locals["infos"] if "episode" in info]
         return True
 
+    def update(self, env: VecEnv, steps: int) -> np.ndarray:
+        """Set the mixture of ``steps`` on ``env``'s environments; returns it. SB3 resets the
+        environments (drawing their first levels) before a callback runs, so call this before
+        ``learn`` for the first decisions to be drawn from the schedule's mixture too."""
+        self.frontier = self.schedule.frontier(steps, self.returns)
+        mixture = frontier_mixture(self.frontier, self.schedule.levels, self.schedule.keep)
+        env.env_method("set_mixture", mixture)
+        return mixture
+
     def _on_rollout_start(self) -> None:
-        frontier = self.schedule.frontier(self.num_timesteps, self.returns)
-        mixture = frontier_mixture(frontier, self.schedule.levels, self.schedule.keep)
-        self.training_env.env_method("set_mixture", mixture)
-        self.logger.record("gas/frontier", frontier)
+        mixture = self.update(self.training_env, self.num_timesteps)
+        self.logger.record("gas/frontier", self.frontier)
         for level, mass in enumerate(mixture):
             self.logger.record(f"gas/level{level}", mass)

@@ -36,6 +36,7 @@ def plot_method_curves(
     ylabel: str = "success",
     ylim: tuple[float, float] | None = (-0.05, 1.05),
     log: bool = False,
+    xlabel: str = "fine-tuning steps",
 ) -> Figure:
     """One panel per curve (``panels[label]``: tidy ``method, step, mean, low, high``), one line
     per method with its 90% CI band; success on ``[0, 1]`` by default (``log``: a symmetric-log
@@ -52,7 +53,7 @@ def plot_method_curves(
             ax.fill_between(
                 rows_["step"], rows_["low"], rows_["high"], color=f"C{i}", alpha=0.2, lw=0
             )
-        ax.set(title=label, xlabel="fine-tuning steps", ylabel=ylabel)
+        ax.set(title=label, xlabel=xlabel, ylabel=ylabel)
         if ylim is not None:
             ax.set_ylim(*ylim)
         if log:

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
+from forgetting_bench import registry
 from forgetting_bench.testbeds.robotic.sequences import load_sequence, shipped_sequences
 
 if TYPE_CHECKING:
@@ -52,7 +53,8 @@ class Testbed:
     (``method`` a :class:`~forgetting_bench.methods.MethodConfig`), with ``work_dir=`` the run
     directory when ``resumable``."""
     methods: Sequence[str] | None = None
-    """The methods it runs (names in :data:`forgetting_bench.registry.methods`); None: all."""
+    """The methods it runs (names in :data:`forgetting_bench.registry.methods`); None: all but
+    those run only where listed (``Method.listed_only``)."""
     resumable: bool = False
     """``run`` checkpoints into (and resumes from) the ``work_dir`` it is given."""
     resolve: Callable[[Any], dict[str, Any]] | None = None
@@ -80,7 +82,9 @@ class Testbed:
         )
 
     def supports(self, method: str) -> bool:
-        return self.methods is None or method in self.methods
+        if self.methods is not None:
+            return method in self.methods
+        return not registry.methods[method].listed_only
 
     def missing(self) -> dict[str, str]:
         """The modules of :attr:`requires` not installed here, with their extras."""

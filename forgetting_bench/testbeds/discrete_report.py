@@ -52,7 +52,7 @@ class Section:
             "(1 − AUC_scratch); — is no reference, or a reference already at 1.",
             "",
         ]  # fmt: skip
-        for index, (name, setting) in enumerate(_settings(runs)):
+        for index, (name, setting) in enumerate(settings_of(runs)):
             lines += self._setting(results, name, setting, runs, out, f"_{index}" if index else "")
         return lines
 
@@ -89,12 +89,12 @@ class Section:
             interval_table(forgetting, "measure", "method"), out,
             f"{self.testbed}_forgetting{suffix}",
         )  # fmt: skip
-        panels = {labels[c]: _curves(results, setting, c) for c in parts}
+        panels = {labels[c]: method_curves(results, setting, c) for c in parts}
         lines += figure_block(
             plot_method_curves(panels, f"{title}: success per {self.part}"),
             out, f"{self.testbed}_{self.part}s{suffix}.png", f"success per {self.part}",
         )  # fmt: skip
-        kl = {"KL(π_pre ‖ π_θ) on retained states": _curves(results, setting, "kl_prior")}
+        kl = {"KL(π_pre ‖ π_θ) on retained states": method_curves(results, setting, "kl_prior")}
         lines += figure_block(
             plot_method_curves(kl, f"{title}: distance from π_pre", "nats", None),
             out, f"{self.testbed}_kl{suffix}.png", "KL to the pre-trained policy",
@@ -102,7 +102,7 @@ class Section:
         return lines
 
 
-def _settings(runs: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
+def settings_of(runs: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
     """The settings, named by the parameters that differ between them (empty for one)."""
     params = param_columns(runs)
     varying = [c for c in params if runs[c].astype(str).nunique() > 1]
@@ -126,14 +126,14 @@ def _reference(setting: pd.DataFrame, runs: pd.DataFrame, ignores: frozenset[str
     return scratch
 
 
-def _interval(values: np.ndarray) -> dict[str, float]:
+def interval(values: np.ndarray) -> dict[str, float]:
     if len(values) == 0 or not np.isfinite(values).all():
         return dict.fromkeys(("mean", "low", "high"), np.nan)
     iv = bootstrap_ci(values)
     return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
 
 
-def _auc(results: Results, run_id: str, curve: str) -> float:
+def auc_of(results: Results, run_id: str, curve: str) -> float:
     metrics = results.metrics(run_id)
     return float(auc(metrics["step"], metrics[curve]))
 
@@ -146,13 +146,13 @@ def _transfer(
     for method, cells in setting.groupby("method", sort=False):
         for curve in curves:
             baseline = (
-                float(np.mean([_auc(results, r, curve) for r in reference["run_id"]]))
+                float(np.mean([auc_of(results, r, curve) for r in reference["run_id"]]))
                 if len(reference)
                 else np.nan
             )
-            values = np.array([_auc(results, r, curve) for r in cells["run_id"]])
+            values = np.array([auc_of(results, r, curve) for r in cells["run_id"]])
             ft = forward_transfer(values, baseline)
-            rows.append({"method": method, "curve": curve, **_interval(ft)})
+            rows.append({"method": method, "curve": curve, **interval(ft)})
     return pd.DataFrame(rows)
 
 
@@ -166,11 +166,11 @@ def _forgetting(setting: pd.DataFrame, far: list[str], labels: dict[str, str]) -
             for key, what in measures.items():
                 values = cells[f"summary.{name}_{key}"].to_numpy(float)
                 measure = f"{labels[name]}: {what}"
-                rows.append({"method": method, "measure": measure, **_interval(values)})
+                rows.append({"method": method, "measure": measure, **interval(values)})
     return pd.DataFrame(rows)
 
 
-def _curves(results: Results, setting: pd.DataFrame, metric: str) -> pd.DataFrame:
+def method_curves(results: Results, setting: pd.DataFrame, metric: str) -> pd.DataFrame:
     """Tidy ``method, step, mean, low, high`` of ``metric`` over seeds, per method."""
     rows = []
     for method, cells in setting.groupby("method", sort=False):

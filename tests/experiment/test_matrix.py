@@ -83,7 +83,7 @@ params.apple = { finetune_episodes = 100 }
         ("", "matrix 'm' has no [[experiment]] tables"),
         (
             BASE.replace('"apple"', '"aple"'),
-            "unknown testbed 'aple'; known: apple, babyai, mdp, minigrid, montezuma, nethack, "
+            "unknown testbed 'aple'; known: apple, babyai, gas, mdp, minigrid, montezuma, nethack, "
             "robotic",
         ),
         (BASE.replace('"scratch"', '"ewc"'), "unknown method 'ewc'; known: finetune, scratch"),

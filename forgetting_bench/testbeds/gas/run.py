@@ -1,0 +1,323 @@
+"""One cell of testbed ``gas`` (issue 17, SPEC §3.5): PPO in a discretised action space, at the
+finest level alone (``scratch``) or growing it from coarse to fine (``gas``), every level's
+success measured along the way.
+
+The task (:attr:`GASConfig.task`) is :class:`~.point.PointReachEnv` (``point``) or a Meta-World
+v3 task (its id: the episode ends on success or after ``max_steps``, Meta-World's dense reward).
+Each action dimension is discretised into the nested ``bins`` (2 → 3 → 5 → 9 → 17 by default),
+and an action at level ℓ is held ``holds[ℓ]`` steps (:class:`~forgetting_bench.gas.levels.Levels`);
+the agent is :class:`~forgetting_bench.agents.gas.GASPolicy` on
+:class:`~forgetting_bench.agents.ppo.RegularisedPPO`, with :data:`PPO_SETTINGS`.
+
+- ``scratch`` acts at the finest level from the start (the baseline: the same policy, no growth);
+- ``gas`` moves its frontier from level 0 to the finest by its ``schedule``: ``linear`` over
+  ``grow_until`` of the steps, ``triggered`` by the mean return, or ``pbt``, a Ray Tune
+  population (:mod:`forgetting_bench.gas.pbt`); ``keep`` of the mixture stays on level 0.
+
+Every ``eval_every`` steps the run records (``metrics.csv``) ``level<ℓ>``, the success of
+``eval_episodes`` episodes acted at level ℓ alone (sampled from its pooled distribution, the
+level's holds; episode ``i`` seeded ``(seed, "gas/evaluation/level<ℓ>", i)``), ``success``
+(the finest level's: the task as the agent finally acts), ``frontier`` (the last the schedule
+set; NaN before training) and ``return`` (the mean training return of the chunk's episodes).
+It checkpoints there and a rerun resumes; each chunk starts from episodes seeded ``(seed,
+chunk)`` and from the schedule's mixture, so a resumed run equals an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import torch
+from gymnasium.wrappers import TimeLimit
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.vec_env import VecEnv
+
+from forgetting_bench.agents.families import PPO_FAMILY
+from forgetting_bench.agents.gas import GASPolicy, GrowthCallback
+from forgetting_bench.agents.ppo import RegularisedPPO
+from forgetting_bench.agents.sb3_logging import make_logger
+from forgetting_bench.config import require, require_positive
+from forgetting_bench.gas.env import GrowingActions
+from forgetting_bench.gas.levels import Levels
+from forgetting_bench.gas.schedules import Fixed, Linear, Schedule, Triggered
+from forgetting_bench.methods import MethodConfig
+from forgetting_bench.runs.checkpoints import Checkpoints
+from forgetting_bench.runs.result import RunResult
+from forgetting_bench.runs.resume import Record, resume
+from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
+from forgetting_bench.seeding import derive_seed
+from forgetting_bench.storage import atomic_write_text
+from forgetting_bench.testbeds.gas.point import PointReachEnv
+from forgetting_bench.testbeds.robotic.metaworld_stages import check_task
+
+PPO_SETTINGS = dict(
+    batch_size=256, n_epochs=4, gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.01,
+    vf_coef=0.5, max_grad_norm=0.5,
+)  # fmt: skip
+"""PPO's hyperparameters here (over SB3's): the discrete testbeds' (rl-starter-files'), with the
+learning rate a field of the config (SB3's 3e-4 by default; PBT mutates it)."""
+
+GAS_STATE = "gas.json"
+"""A checkpoint's schedule state and the training returns so far."""
+
+
+@dataclass(frozen=True)
+class GASConfig:
+    """A run of testbed ``gas`` (module docstring)."""
+
+    task: str = "point"
+    """``point`` (:class:`~.point.PointReachEnv`) or a Meta-World v3 task id (``reach-v3``)."""
+    bins: tuple[int, ...] = (2, 3, 5, 9, 17)
+    """Points per action dimension at each level, nested (each level's points among the
+    next's)."""
+    holds: tuple[int, ...] = (8, 4, 2, 1, 1)
+    """Environment steps an action of each level is held."""
+    max_steps: int = 200
+    """The episode's time limit (environment steps)."""
+    steps: int = 204_800
+    """Training environment steps (all environments together)."""
+    eval_every: int = 10_240
+    """Steps between evaluation points: a multiple of a rollout (n_envs × n_steps)."""
+    eval_episodes: int = 10
+    """Episodes per level per evaluation."""
+    n_envs: int = 8
+    """Environments PPO collects a rollout from."""
+    n_steps: int = 128
+    """Steps per environment per rollout."""
+    learning_rate: float = 3e-4
+    """Adam's learning rate (a PBT trial's starting value)."""
+    width: int = 64
+    """Width of the policy's and the value function's MLP."""
+    depth: int = 2
+    """Hidden layers of each MLP."""
+    threads: int = 1
+    """Torch threads of the run."""
+
+    def __post_init__(self) -> None:
+        require_positive(self, "max_steps", "steps", "eval_every", "eval_episodes", "n_envs",
+                         "n_steps", "width", "depth", "threads")  # fmt: skip
+        require(self.learning_rate > 0, f"invalid learning_rate={self.learning_rate}; valid: > 0")
+        if self.task != "point":
+            check_task(self.task)
+        rollout = self.n_envs * self.n_steps
+        require(
+            self.eval_every % rollout == 0,
+            f"invalid eval_every={self.eval_every}; valid: a multiple of n_envs × n_steps = "
+            f"{rollout} (a rollout must end where an evaluation begins)",
+        )
+        require(
+            self.steps % self.eval_every == 0,
+            f"invalid steps={self.steps}; valid: a multiple of eval_every={self.eval_every}",
+        )
+        Levels.box(gym.spaces.Box(-1, 1, (1,), np.float32), self.bins, self.holds)
+
+    def make_task(self) -> gym.Env:
+        if self.task == "point":
+            return PointReachEnv(max_steps=self.max_steps)
+        from forgetting_bench.testbeds.robotic.metaworld_stages import MetaWorldStage
+
+        return SuccessEnds(TimeLimit(MetaWorldStage(self.task, max_steps=self.max_steps),
+                                     self.max_steps))  # fmt: skip
+
+    @cached_property
+    def levels(self) -> Levels:
+        return Levels.box(self.make_task().action_space, self.bins, self.holds)
+
+    def make_env(self, mixture: np.ndarray | None = None) -> GrowingActions:
+        return GrowingActions(self.make_task(), self.levels, mixture)
+
+    def training_env(self) -> VecEnv:
+        return make_vec_env(self.make_env, n_envs=self.n_envs)
+
+    def settings(self, seed: int) -> dict[str, Any]:
+        """The agent's keyword arguments."""
+        return dict(
+            PPO_SETTINGS, learning_rate=self.learning_rate, n_steps=self.n_steps,
+            seed=derive_seed(seed, "gas/agent") % 2**32,
+            policy_kwargs=dict(levels=self.levels, net_arch=[self.width] * self.depth),
+        )  # fmt: skip
+
+    def schedule(self, method: MethodConfig) -> Schedule:
+        """``scratch``: the finest level alone; ``gas``: its schedule (module docstring)."""
+        levels, params = self.levels.levels, method.params
+        if method.name == "scratch":
+            return Fixed(levels)
+        if params["schedule"] == "linear":
+            end = max(1, round(params["grow_until"] * self.steps))
+            return Linear(levels, params["keep"], start=0, end=end)
+        if params["schedule"] == "triggered":
+            return Triggered(levels, params["keep"], params["threshold"], params["window"])
+        raise ValueError(f"schedule {params['schedule']!r} is run by the PBT driver")
+
+
+class SuccessEnds(gym.Wrapper):
+    """Ends an episode (terminated) on the step that reports ``info["success"]``."""
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated or bool(info.get("success")), truncated, info
+
+
+def check(config: GASConfig, method: MethodConfig) -> None:
+    """Refuse, when the matrix is read, the parameters a cell cannot run."""
+    if method.name != "gas":
+        return
+    p = method.params
+    require(0 <= p["keep"] <= 1, f"invalid keep={p['keep']} for method 'gas'; valid: 0 .. 1")
+    require(
+        0 < p["grow_until"] <= 1,
+        f"invalid grow_until={p['grow_until']} for method 'gas'; valid: > 0 and <= 1",
+    )
+    require(p["window"] >= 1, f"invalid window={p['window']} for method 'gas'; valid: >= 1")
+    require(
+        p["population"] >= 2,
+        f"invalid population={p['population']} for method 'gas'; valid: >= 2",
+    )
+
+
+def resolved(config: GASConfig) -> dict[str, Any]:
+    """The levels' action values and holds, and the agent, for each cell's ``config.json``."""
+    levels = config.levels
+    values = [
+        [[round(float(v), 6) for v in part.values(k)[:, 0]] for part in levels.parts]
+        for k in range(levels.levels)
+    ]
+    return {
+        "levels": {"values": values, "holds": list(levels.holds or ())},
+        "agent": {"algorithm": RegularisedPPO.__name__, "policy": GASPolicy.__name__,
+                  "hyperparameters": {**PPO_FAMILY.hyperparameters, **PPO_SETTINGS,
+                                      "learning_rate": config.learning_rate}},
+    }  # fmt: skip
+
+
+def level_success(model: Any, env: GrowingActions, seed: int, purpose: str, n: int) -> float:
+    """The fraction of ``n`` episodes of ``env`` (episode ``i`` seeded ``(seed, purpose, i)``)
+    that ``model``'s stochastic policy ends with ``info["success"]``."""
+    solved = 0
+    for i in range(n):
+        obs, _ = env.reset(seed=derive_seed(seed, purpose, i))
+        done, info = False, {}
+        while not done:
+            action = model.predict(obs, deterministic=False)[0]
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        solved += bool(info.get("success"))
+    return solved / n
+
+
+class Cell:
+    """One run's agent, schedule and evaluation environments."""
+
+    def __init__(self, config: GASConfig, seed: int, method: MethodConfig) -> None:
+        self.config, self.seed = config, seed
+        self.env = config.training_env()
+        self.growth = GrowthCallback(config.schedule(method))
+        levels = config.levels.levels
+        self.eval_envs = [config.make_env(np.eye(levels)[k]) for k in range(levels)]
+        self.model: RegularisedPPO | None = None
+
+    def start(self) -> None:
+        self.model = PPO_FAMILY.new(GASPolicy, self.env, **self.config.settings(self.seed))
+        self.model.start_finetuning()
+
+    def resume(self, directory: Path) -> None:
+        self.model = PPO_FAMILY.resume(directory, self.env, MethodConfig("scratch"))
+        state = json.loads((directory / GAS_STATE).read_text(encoding="utf-8"))
+        self.growth.returns = [float(r) for r in state["returns"]]
+        self.growth.schedule.load_state_dict(state["schedule"])
+
+    def save(self, directory: Path) -> None:
+        assert self.model is not None
+        PPO_FAMILY.save(self.model, directory)
+        state = {"returns": self.growth.returns, "schedule": self.growth.schedule.state_dict()}
+        atomic_write_text(directory / GAS_STATE, json.dumps(state))
+
+    def learn(self, chunk: int, first: bool) -> None:
+        assert self.model is not None
+        seed = derive_seed(self.seed, "gas/training-episode", chunk)
+        self.growth.update(self.env, self.model.num_timesteps)  # the chunk's first levels
+        PPO_FAMILY.learn(self.model, self.config.eval_every, seed, first, self.growth)
+
+    def evaluate(self, step: int, returns: list[float]) -> dict[str, Any]:
+        config = self.config
+        row: dict[str, Any] = {"step": step}
+        for k, env in enumerate(self.eval_envs):
+            purpose = f"gas/evaluation/level{k}"
+            row[f"level{k}"] = level_success(self.model, env, self.seed, purpose,
+                                             config.eval_episodes)  # fmt: skip
+        row["success"] = row[f"level{len(self.eval_envs) - 1}"]
+        row["frontier"] = self.growth.frontier
+        row["return"] = float(np.mean(returns)) if returns else np.nan
+        return row
+
+
+def run_gas(
+    config: GASConfig, seed: int, method: MethodConfig, work_dir: Path | None = None
+) -> RunResult:
+    """Train and evaluate one cell (module docstring); ``config.threads`` torch threads (the
+    caller's count restored on return)."""
+    check(config, method)
+    if method.name == "gas" and method.params["schedule"] == "pbt":
+        from forgetting_bench.gas.pbt import run_pbt
+
+        return run_pbt(config, seed, method, work_dir)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _run(config, seed, method, work_dir)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(config: GASConfig, seed: int, method: MethodConfig, work_dir: Path | None) -> RunResult:
+    torch.manual_seed(seed)
+    cell = Cell(config, seed, method)
+    resumed = resume(cell.resume, work_dir, config.eval_every) if work_dir is not None else None
+    if resumed is None:
+        cell.start()
+        record, first = Record(), 0
+        if work_dir is not None:
+            shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
+    else:
+        record, first = resumed
+    model = cell.model
+    assert model is not None
+    model.set_logger(make_logger(work_dir / SB3_LOG) if work_dir is not None else Logger(None, []))
+    for step in range(first, config.steps + 1, config.eval_every):
+        ended = len(cell.growth.returns)
+        if step > 0:
+            cell.learn(step // config.eval_every, first=step == config.eval_every)
+        row = cell.evaluate(step, cell.growth.returns[ended:])
+        record.add(row, None)
+        if work_dir is None:
+            continue
+        write_progress(work_dir, step=step, steps=config.steps, success=row["success"],
+                       coarse=row["level0"])  # fmt: skip
+        if step < config.steps:
+            with Checkpoints(work_dir / CHECKPOINTS).write(step) as directory:
+                cell.save(directory)
+                record.save(directory)
+    metrics = pd.DataFrame(record.rows)
+    return RunResult(metrics=metrics, summary=summary(metrics, config.levels.levels))
+
+
+def summary(metrics: pd.DataFrame, levels: int) -> dict[str, float]:
+    """Per level (and ``success``, the finest) its final and mean success, its best and its
+    largest drop below the best reached before (how much of a level's skill was lost later)."""
+    out = {}
+    for column in [*(f"level{k}" for k in range(levels)), "success"]:
+        values = metrics[column].to_numpy(float)
+        out[f"{column}_final"] = float(values[-1])
+        out[f"{column}_mean"] = float(values.mean())
+        out[f"{column}_best"] = float(values.max())
+        out[f"{column}_drop"] = float((np.maximum.accumulate(values) - values).max())
+    return out

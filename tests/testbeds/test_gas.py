@@ -1,0 +1,71 @@
+"""Testbed ``gas``: cells end to end at tiny budgets (PointReach and a Meta-World stage),
+resumed to the same numbers; bad settings refused in one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from forgetting_bench.errors import ConfigError
+from forgetting_bench.testbeds.gas.run import GASConfig, check, run_gas
+
+TINY = dict(steps=512, eval_every=256, n_envs=2, n_steps=128, eval_episodes=2, max_steps=40,
+            width=16, depth=1)  # fmt: skip
+
+
+@pytest.mark.parametrize("schedule", ["linear", "triggered"])
+def test_a_run_measures_every_level_and_resumes_to_the_same_numbers(
+    tmp_path: Path, make_method, schedule: str
+) -> None:
+    config = GASConfig(**TINY)
+    method = make_method("gas", schedule=schedule, threshold=0.0, window=1, keep=0.25)
+    reference = run_gas(config, 0, method, work_dir=tmp_path)
+    assert sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir()) == [0, 256]
+    resumed = run_gas(config, 0, method, work_dir=tmp_path)  # from 256
+    pd.testing.assert_frame_equal(resumed.metrics, reference.metrics)
+    metrics = reference.metrics
+    assert list(metrics) == ["step", *(f"level{k}" for k in range(5)), "success", "frontier",
+                             "return"]  # fmt: skip
+    assert (metrics["success"] == metrics["level4"]).all()
+    # the frontier of each chunk's one rollout: linear is at 0 for the first, at the finest
+    # level (4) from half the steps on; triggered (any return, every episode) grows one level
+    # per chunk
+    expected = [0.0, 4.0] if schedule == "linear" else [0.0, 1.0]
+    assert np.isnan(metrics["frontier"][0]) and list(metrics["frontier"][1:]) == expected
+    assert reference.summary["level0_drop"] >= 0
+
+
+def test_scratch_acts_at_the_finest_level_alone(make_method) -> None:
+    metrics = run_gas(GASConfig(**TINY), 0, make_method("scratch")).metrics
+    assert list(metrics["frontier"][1:]) == [4.0, 4.0]
+
+
+def test_a_metaworld_stage_with_discretised_actions(make_method) -> None:
+    config = GASConfig(task="reach-v3", bins=(2, 3), holds=(2, 1), **TINY)
+    assert config.levels.space.nvec.tolist() == [3, 3, 3, 3]  # x, y, z, gripper
+    metrics = run_gas(config, 0, make_method("gas")).metrics
+    assert list(metrics) == ["step", "level0", "level1", "success", "frontier", "return"]
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        (dict(bins=(2, 4, 5)), "not nested"),
+        (dict(holds=(8, 4)), "holds"),
+        (dict(task="reach-v9"), "reach-v9"),
+        (dict(eval_every=300), "eval_every=300"),
+    ],
+)
+def test_bad_settings_are_refused_in_one_line(values: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        GASConfig(**{**TINY, **values})
+
+
+def test_bad_method_parameters_are_refused(make_method) -> None:
+    with pytest.raises(ConfigError, match=r"keep=1\.5"):
+        check(GASConfig(**TINY), make_method("gas", keep=1.5))
+    with pytest.raises(ConfigError, match=r"grow_until=0\.0"):
+        check(GASConfig(**TINY), make_method("gas", grow_until=0.0))
