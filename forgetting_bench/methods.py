@@ -293,7 +293,9 @@ GAS = Method(
         Parameter("threshold", float, 0.5,
                   "triggered: the mean return of the last window episodes that grows a level"),
         Parameter("window", int, 20, "triggered: episodes per mean, and at least per level"),
-        Parameter("population", int, 4, "pbt: the trials of the population"),
+        Parameter("population", int, 4, "pbt: the members (Ray Tune trials) of the population"),
+        Parameter("perturb_every", int, 2,
+                  "pbt: evaluation chunks between two exploit-and-explore steps of a member"),
     ),
 )  # fmt: skip
 

@@ -9,6 +9,7 @@ report section, registered in :data:`forgetting_bench.registry.testbeds`.
 ``babyai/``     BabyAI imperfect cloning (FPC's NetHack setting at CPU scale: the bot's clone, PPO)
 ``montezuma/``  Montezuma's Revenge state coverage (FPC's: from Room 7, then Room 1; PPO with RND)
 ``nethack/``    NetHack imperfect cloning (FPC's: a clone of NLD-layout games, PPO, per-level saves)
+``gas/``        growing action spaces (GAS): PointReach and Meta-World stages, discretised actions
 ``discrete.py`` what the discrete testbeds share: the PPO cell measured per part (room, stage)
 ``stitched.py`` :class:`~forgetting_bench.testbeds.stitched.StitchedEnv`, which stitches stages
 ==============  ===========================================================================

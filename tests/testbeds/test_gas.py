@@ -3,6 +3,7 @@ resumed to the same numbers; bad settings refused in one line."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -69,3 +70,25 @@ def test_bad_method_parameters_are_refused(make_method) -> None:
         check(GASConfig(**TINY), make_method("gas", keep=1.5))
     with pytest.raises(ConfigError, match=r"grow_until=0\.0"):
         check(GASConfig(**TINY), make_method("gas", grow_until=0.0))
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:Consider boosting PBT performance")
+def test_a_pbt_population_on_a_local_ray_cluster(tmp_path: Path, make_method) -> None:
+    """Ray Tune's PBT over two members: they report every chunk, the bottom one copies the top
+    one and mutates its learning rate (and frontier); the cell records the best member's row
+    at each step; a rerun restores the finished experiment and returns the same numbers."""
+    config = GASConfig(**TINY)
+    method = make_method("gas", schedule="pbt", population=2, perturb_every=1)
+    result = run_gas(config, 0, method, work_dir=tmp_path)
+    metrics = result.metrics
+    assert list(metrics["step"]) == [0, 256, 512]
+    assert {"level0", "success", "frontier", "learning_rate", "member",
+            "population_success"} <= set(metrics)  # fmt: skip
+    members = [pd.read_csv(p) for p in (tmp_path / "pbt" / "population").glob("m*/progress.csv")]
+    assert len(members) == 2 and all(m["step"].iloc[-1] == 512 for m in members)
+    reports = pd.concat(members)  # a member that copied another may report a step again
+    rates = [json.loads(row)["learning_rate"] for row in reports["row"]]
+    assert any(rate != config.learning_rate for rate in rates)  # mutated
+    again = run_gas(config, 0, method, work_dir=tmp_path)
+    pd.testing.assert_frame_equal(again.metrics, metrics)

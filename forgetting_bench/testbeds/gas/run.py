@@ -182,6 +182,10 @@ def check(config: GASConfig, method: MethodConfig) -> None:
         p["population"] >= 2,
         f"invalid population={p['population']} for method 'gas'; valid: >= 2",
     )
+    require(
+        p["perturb_every"] >= 1,
+        f"invalid perturb_every={p['perturb_every']} for method 'gas'; valid: >= 1",
+    )
 
 
 def resolved(config: GASConfig) -> dict[str, Any]:
@@ -215,12 +219,12 @@ def level_success(model: Any, env: GrowingActions, seed: int, purpose: str, n: i
 
 
 class Cell:
-    """One run's agent, schedule and evaluation environments."""
+    """One run's agent, schedule and evaluation environments (a PBT member is one too)."""
 
-    def __init__(self, config: GASConfig, seed: int, method: MethodConfig) -> None:
+    def __init__(self, config: GASConfig, seed: int, schedule: Schedule) -> None:
         self.config, self.seed = config, seed
         self.env = config.training_env()
-        self.growth = GrowthCallback(config.schedule(method))
+        self.growth = GrowthCallback(schedule)
         levels = config.levels.levels
         self.eval_envs = [config.make_env(np.eye(levels)[k]) for k in range(levels)]
         self.model: RegularisedPPO | None = None
@@ -280,7 +284,7 @@ def run_gas(
 
 def _run(config: GASConfig, seed: int, method: MethodConfig, work_dir: Path | None) -> RunResult:
     torch.manual_seed(seed)
-    cell = Cell(config, seed, method)
+    cell = Cell(config, seed, config.schedule(method))
     resumed = resume(cell.resume, work_dir, config.eval_every) if work_dir is not None else None
     if resumed is None:
         cell.start()

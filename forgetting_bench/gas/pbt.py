@@ -1,0 +1,191 @@
+"""GAS with population-based training (SPEC §3.5; issue 17): the schedule is searched, not set.
+
+GAS (Farquhar et al., 2020) grows its action space under PBT (Jaderberg et al., 2017): each
+member of a population trains with its own *frontier* (the level its mixture is at,
+:func:`~forgetting_bench.gas.schedules.frontier_mixture`) and learning rate; every
+``perturb_every`` evaluation chunks, Ray Tune's
+:class:`~ray.tune.schedulers.PopulationBasedTraining` has the members in the bottom quarter by
+score copy a member of the top quarter (its weights, optimiser state and record, from its
+checkpoint) and mutate its hyperparameters: the frontier moves one level up or down (or, with
+probability 1/4, is drawn afresh), the learning rate is multiplied by 0.8 or 1.2 (or drawn
+afresh, log-uniformly from 1e-4 to 1e-3). The score is the mean return of the member's training
+episodes in its last chunk, at the levels it acts at (what the GAS paper's PBT maximises); every
+member starts at level 0 and the configured learning rate.
+
+A cell of testbed ``gas`` with ``schedule = "pbt"`` runs such a population on Ray (a local
+cluster of ``population`` CPUs is started if none is connected; each member a trial of one CPU
+and ``threads`` torch threads) and records, at each evaluation point, the row of the member with
+the best score there (its every-level success and its frontier), and ``population_success``, the
+members' mean finest-level success. Every member trains ``steps`` steps, so the population's
+compute is ``population`` times a cell's. Tune keeps the experiment in the run directory
+(``pbt/``): a rerun after a kill restores it and finishes the members from their last
+checkpoints. The members' episodes and evaluations are seeded from the cell's seed and their
+index; which member copies which depends on the order in which they report, so a PBT cell is
+not reproducible step for step as the others are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from stable_baselines3.common.logger import Logger
+
+from forgetting_bench.gas.schedules import Fixed
+from forgetting_bench.methods import MethodConfig
+from forgetting_bench.runs.result import RunResult
+from forgetting_bench.runs.resume import Record
+from forgetting_bench.seeding import derive_seed
+from forgetting_bench.storage import atomic_write_text
+from forgetting_bench.testbeds.gas.run import Cell, GASConfig, summary
+
+MEMBER = "member.json"
+"""A member checkpoint's step and its record's rows (beside the agent's training state)."""
+
+LR_RANGE = (1e-4, 1e-3)
+"""Where a resampled learning rate is drawn from (log-uniformly)."""
+
+
+def _member(hyper: dict[str, Any], config: GASConfig, seed: int, keep: float) -> None:
+    """One member of the population, as a Ray Tune function trainable."""
+    from ray import tune
+
+    torch.set_num_threads(config.threads)
+    index = int(tune.get_context().get_trial_name().removeprefix("member"))
+    member_seed = derive_seed(seed, "gas/pbt/member", index)
+    levels = config.levels.levels
+    frontier, lr = float(hyper["frontier"]), float(hyper["learning_rate"])
+    cell = Cell(dataclasses.replace(config, learning_rate=lr), member_seed,
+                Fixed(levels, keep, level=frontier))  # fmt: skip
+    checkpoint = tune.get_checkpoint()
+    if checkpoint is None:
+        cell.start()
+        record, step = Record(), 0
+    else:
+        with checkpoint.as_directory() as directory:
+            cell.resume(Path(directory))
+            state = json.loads((Path(directory) / MEMBER).read_text(encoding="utf-8"))
+        record, step = Record(state["rows"]), int(state["step"])
+        cell.growth.schedule = Fixed(levels, keep, level=frontier)  # this member's, mutated
+    model = cell.model
+    assert model is not None
+    model.learning_rate = lr
+    model._setup_lr_schedule()
+    model.set_logger(Logger(None, []))
+    while step <= config.steps:
+        ended = len(cell.growth.returns)
+        if step > 0:
+            cell.learn(step // config.eval_every, first=step == config.eval_every)
+        row = cell.evaluate(step, cell.growth.returns[ended:])
+        row |= {"learning_rate": lr, "member": index}
+        record.add(row, None)
+        score = 0.0 if np.isnan(row["return"]) else row["return"]
+        with tempfile.TemporaryDirectory() as directory:
+            cell.save(Path(directory))
+            state = {"step": step + config.eval_every, "rows": record.rows}
+            atomic_write_text(Path(directory) / MEMBER, json.dumps(state))
+            tune.report(
+                {"score": score, "step": step, "member": index, "row": json.dumps(row)},
+                checkpoint=tune.Checkpoint.from_directory(directory),
+            )
+        step += config.eval_every
+
+
+def _member_name(trial: Any) -> str:
+    return f"member{trial.config['member']}"
+
+
+def run_pbt(
+    config: GASConfig, seed: int, method: MethodConfig, work_dir: Path | None = None
+) -> RunResult:
+    """A PBT population's cell (module docstring)."""
+    import ray
+
+    population, levels = method.params["population"], config.levels.levels
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: Tune prints nothing
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=min(population, os.cpu_count() or 1), include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)  # fmt: skip
+    try:
+        with tempfile.TemporaryDirectory() as scratch:
+            root = Path(scratch) if work_dir is None else work_dir
+            return _run(config, seed, method, root / "pbt", population, levels)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _run(
+    config: GASConfig, seed: int, method: MethodConfig, storage: Path, population: int,
+    levels: int,
+) -> RunResult:  # fmt: skip
+    from ray import tune
+    from ray.tune.schedulers import PopulationBasedTraining
+
+    scheduler = PopulationBasedTraining(
+        time_attr="training_iteration",
+        perturbation_interval=method.params["perturb_every"],
+        hyperparam_mutations={
+            "frontier": list(range(levels)),
+            "learning_rate": tune.loguniform(*LR_RANGE),
+        },
+    )
+    trainable = tune.with_resources(
+        tune.with_parameters(_member, config=config, seed=seed, keep=method.params["keep"]),
+        {"cpu": 1},
+    )
+    path = storage / "population"
+    if tune.Tuner.can_restore(str(path)):
+        tuner = tune.Tuner.restore(str(path), trainable, resume_unfinished=True)
+    else:
+        members = tune.grid_search(list(range(population)))
+        space = {"frontier": 0, "learning_rate": config.learning_rate, "member": members}
+        tuner = tune.Tuner(
+            trainable,
+            param_space=space,
+            tune_config=tune.TuneConfig(
+                scheduler=scheduler,
+                metric="score",
+                mode="max",
+                num_samples=1,
+                trial_name_creator=_member_name,
+                trial_dirname_creator=_member_name,
+            ),
+            run_config=tune.RunConfig(
+                name="population",
+                storage_path=str(storage.resolve()),
+                verbose=0,
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=3),
+            ),
+        )
+    grid = tuner.fit()
+    if grid.errors:
+        raise RuntimeError(f"PBT: {len(grid.errors)} members failed; first: {grid.errors[0]}")
+    return _population_result([r.metrics_dataframe for r in grid], levels)
+
+
+def _population_result(members: list[pd.DataFrame], levels: int) -> RunResult:
+    """At each evaluation step, the row of the member with the best score there (ties: the
+    lowest member; a member that reported the step twice: its later report), and the members'
+    mean finest-level success."""
+    reports = pd.concat(members, ignore_index=True)
+    order = ["score", "member", "training_iteration"]
+    reports = reports.sort_values(order, ascending=[False, True, False], kind="stable")
+    rows = []
+    for step, at in reports.groupby("step", sort=True):
+        best = json.loads(at["row"].iloc[0])
+        latest = at.sort_values("training_iteration").drop_duplicates("member", keep="last")
+        successes = [json.loads(r)["success"] for r in latest["row"]]
+        rows.append({**best, "step": int(step), "population_success": float(np.mean(successes))})
+    metrics = pd.DataFrame(rows)
+    first = ["step", *(f"level{k}" for k in range(levels)), "success", "frontier", "return"]
+    metrics = metrics[first + [c for c in metrics if c not in first]]
+    return RunResult(metrics=metrics, summary=summary(metrics, levels))
