@@ -125,6 +125,21 @@ def require_positive(config: object, *names: str) -> None:
         require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
 
 
+def require_whole_rollouts(config: Any) -> None:
+    """:func:`require` an on-policy config's ``eval_every`` to be whole rollouts (``n_envs ×
+    n_steps``) and its ``steps`` whole chunks of ``eval_every``."""
+    rollout = config.n_envs * config.n_steps
+    require(
+        config.eval_every % rollout == 0,
+        f"invalid eval_every={config.eval_every}; valid: a multiple of n_envs × n_steps = "
+        f"{rollout} (a rollout must end where an evaluation begins)",
+    )
+    require(
+        config.steps % config.eval_every == 0,
+        f"invalid steps={config.steps}; valid: a multiple of eval_every={config.eval_every}",
+    )
+
+
 def parse_toml(text: str, where: str, keys: tuple[str, ...]) -> dict[str, Any]:
     """The TOML ``text`` of a data file (``where`` names it in errors) as a table whose keys are
     among ``keys``; :class:`ConfigError` for malformed TOML, :class:`UnknownNameError` for a

@@ -10,6 +10,7 @@ to load, and truncating the SB3 log to the step it resumes from.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -80,3 +81,18 @@ def resume(load: Callable[[Path], None], work_dir: Path, every: int) -> tuple[Re
         truncate_log(work_dir / SB3_LOG / "progress.csv", done)
         return record, done + every
     return None
+
+
+def start_or_resume(
+    start: Callable[[], None], load: Callable[[Path], None], work_dir: Path | None, every: int
+) -> tuple[Record, int]:
+    """:func:`resume` a run in ``work_dir`` or, with no checkpoint that loads (or no
+    ``work_dir``), ``start()`` it afresh, clearing the SB3 log a run killed before its first
+    checkpoint left; returns the record and the first evaluation step to run."""
+    resumed = resume(load, work_dir, every) if work_dir is not None else None
+    if resumed is not None:
+        return resumed
+    start()
+    if work_dir is not None:
+        shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
+    return Record(), 0

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import copy
 import json
-import shutil
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator
@@ -53,7 +52,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from forgetting_bench import registry
 from forgetting_bench.agents.families import PPO_FAMILY, PPOFamily
 from forgetting_bench.agents.sb3_logging import make_logger
-from forgetting_bench.config import require, require_positive
+from forgetting_bench.config import require, require_positive, require_whole_rollouts
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.forgetting import forgetting
 from forgetting_bench.metrics.probes import kl_from_prior
@@ -62,10 +61,11 @@ from forgetting_bench.regularisers.base import PretrainData
 from forgetting_bench.regularisers.functional import sb3_dist_params
 from forgetting_bench.runs.checkpoints import Checkpoints
 from forgetting_bench.runs.result import RunResult
-from forgetting_bench.runs.resume import Record, resume
+from forgetting_bench.runs.resume import start_or_resume
 from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_json, cache_dir, cached_build, content_key
+from forgetting_bench.threads import torch_threads
 
 PPO_SETTINGS = dict(
     learning_rate=1e-3, batch_size=256, n_epochs=4, gamma=0.99, gae_lambda=0.95,
@@ -124,16 +124,7 @@ class DiscreteConfig(ABC):
     def __post_init__(self) -> None:
         require_positive(self, "width", "depth", "n_envs", "n_steps", "steps", "eval_every",
                          "eval_episodes", "probe_states", "threads")  # fmt: skip
-        rollout = self.n_envs * self.n_steps
-        require(
-            self.eval_every % rollout == 0,
-            f"invalid eval_every={self.eval_every}; valid: a multiple of n_envs × n_steps = "
-            f"{rollout} (a rollout must end where an evaluation begins)",
-        )
-        require(
-            self.steps % self.eval_every == 0,
-            f"invalid steps={self.steps}; valid: a multiple of eval_every={self.eval_every}",
-        )
+        require_whole_rollouts(self)
 
     @property
     @abstractmethod
@@ -362,12 +353,8 @@ def run_discrete(
     """Fine-tune π_pre (or, for ``scratch``, a fresh agent) with ``method``, evaluating every
     part along the way (module docstring); ``config.threads`` torch threads (the caller's
     count is restored on return)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
+    with torch_threads(config.threads):
         return _run(config, seed, method, work_dir)
-    finally:
-        torch.set_num_threads(threads)
 
 
 class FineTuning:
@@ -427,14 +414,7 @@ def _run(
 ) -> RunResult:
     torch.manual_seed(seed)
     run = FineTuning(config, seed, method)
-    resumed = resume(run.resume, work_dir, config.eval_every) if work_dir is not None else None
-    if resumed is None:
-        run.start()
-        record, first = Record(), 0
-        if work_dir is not None:
-            shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
-    else:
-        record, first = resumed
+    record, first = start_or_resume(run.start, run.resume, work_dir, config.eval_every)
     model = run.model
     model.set_logger(make_logger(work_dir / SB3_LOG) if work_dir is not None else Logger(None, []))
     for step in range(first, config.steps + 1, config.eval_every):

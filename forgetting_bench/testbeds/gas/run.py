@@ -26,7 +26,6 @@ chunk)`` and from the schedule's mixture, so a resumed run equals an uninterrupt
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -45,19 +44,20 @@ from forgetting_bench.agents.families import PPO_FAMILY
 from forgetting_bench.agents.gas import GASPolicy, GrowthCallback
 from forgetting_bench.agents.ppo import RegularisedPPO
 from forgetting_bench.agents.sb3_logging import make_logger
-from forgetting_bench.config import require, require_positive
+from forgetting_bench.config import require, require_positive, require_whole_rollouts
 from forgetting_bench.gas.env import GrowingActions
 from forgetting_bench.gas.levels import Levels
 from forgetting_bench.gas.schedules import Fixed, Linear, Schedule, Triggered
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.checkpoints import Checkpoints
 from forgetting_bench.runs.result import RunResult
-from forgetting_bench.runs.resume import Record, resume
+from forgetting_bench.runs.resume import start_or_resume
 from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_text
 from forgetting_bench.testbeds.gas.point import PointReachEnv
 from forgetting_bench.testbeds.robotic.metaworld_stages import check_task
+from forgetting_bench.threads import torch_threads
 
 PPO_SETTINGS = dict(
     batch_size=256, n_epochs=4, gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.01,
@@ -108,16 +108,7 @@ class GASConfig:
         require(self.learning_rate > 0, f"invalid learning_rate={self.learning_rate}; valid: > 0")
         if self.task != "point":
             check_task(self.task)
-        rollout = self.n_envs * self.n_steps
-        require(
-            self.eval_every % rollout == 0,
-            f"invalid eval_every={self.eval_every}; valid: a multiple of n_envs × n_steps = "
-            f"{rollout} (a rollout must end where an evaluation begins)",
-        )
-        require(
-            self.steps % self.eval_every == 0,
-            f"invalid steps={self.steps}; valid: a multiple of eval_every={self.eval_every}",
-        )
+        require_whole_rollouts(self)
         Levels.box(gym.spaces.Box(-1, 1, (1,), np.float32), self.bins, self.holds)
 
     def make_task(self) -> gym.Env:
@@ -274,25 +265,14 @@ def run_gas(
         from forgetting_bench.gas.pbt import run_pbt
 
         return run_pbt(config, seed, method, work_dir)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
+    with torch_threads(config.threads):
         return _run(config, seed, method, work_dir)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(config: GASConfig, seed: int, method: MethodConfig, work_dir: Path | None) -> RunResult:
     torch.manual_seed(seed)
     cell = Cell(config, seed, config.schedule(method))
-    resumed = resume(cell.resume, work_dir, config.eval_every) if work_dir is not None else None
-    if resumed is None:
-        cell.start()
-        record, first = Record(), 0
-        if work_dir is not None:
-            shutil.rmtree(work_dir / SB3_LOG, ignore_errors=True)
-    else:
-        record, first = resumed
+    record, first = start_or_resume(cell.start, cell.resume, work_dir, config.eval_every)
     model = cell.model
     assert model is not None
     model.set_logger(make_logger(work_dir / SB3_LOG) if work_dir is not None else Logger(None, []))

@@ -71,6 +71,7 @@ from forgetting_bench.testbeds.robotic.pretrained import PretrainConfig, pretrai
 from forgetting_bench.testbeds.robotic.pretraining import Transitions
 from forgetting_bench.testbeds.robotic.ptgm import PTGMLearner, check_ptgm
 from forgetting_bench.testbeds.robotic.sequences import TaskSequence, load_sequence
+from forgetting_bench.threads import torch_threads
 
 SCRATCH_IGNORES = frozenset({
     "reset_last_layer",  # a fine-tuning option of the pre-trained agent
@@ -229,12 +230,8 @@ def run_robotic(
     ``config.threads`` torch threads (and restores the caller's count when it returns).
     """
     check(config, method)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
+    with torch_threads(config.threads):
         return _run(config, seed, method, work_dir)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(
@@ -268,9 +265,7 @@ def run_robotic_seeds(
         "'sac' with a method that fine-tunes π_pre",
     )
     check(config, method)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
+    with torch_threads(config.threads):
         cells = [_Cell(config, seed, method, d) for seed, d in zip(seeds, work_dirs, strict=True)]
         _align(cells)
         batch = SeedBatchedSAC([cell.learner.model for cell in cells], device=device)
@@ -282,8 +277,6 @@ def run_robotic_seeds(
             for cell in cells:
                 cell.measure(step)
         return [cell.result() for cell in cells]
-    finally:
-        torch.set_num_threads(threads)
 
 
 def batchable(config: RoboticConfig, method: MethodConfig) -> bool:
