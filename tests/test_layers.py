@@ -18,13 +18,14 @@ PACKAGE = Path(__file__).resolve().parents[1] / "forgetting_bench"
 LAYERS: dict[str, int] = {
     # 0: foundation, importable by everything
     "errors": 0, "config": 0, "storage": 0, "seeding": 0, "data": 0, "provenance": 0,
-    "registry": 0,
+    "registry": 0, "threads": 0,
     "regularisers": 1,
     "metrics": 2,
     "methods": 3,
     "agents": 4,
     "ptgm": 4,  # PTGM's play data, models and high level (which use the agents)
     "vpt": 4,  # VPT's inverse dynamics model (which uses PTGM's trajectory format)
+    "gas": 4,  # GAS's action levels, wrapper and schedules (which GASPolicy uses)
     "runs": 5,
     "report": 6,
     "testbeds": 7,

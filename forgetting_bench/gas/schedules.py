@@ -8,7 +8,8 @@ the mixture, FPC's question of whether growth forgets the coarse skills). Growin
 frontier, and so the mass, to the finer levels.
 
 - :class:`Fixed`: a constant frontier (``L − 1``: the finest level alone). Under population-based
-  training (:mod:`forgetting_bench.gas.pbt`) the frontier is a hyperparameter that PBT mutates.
+  training (:mod:`forgetting_bench.testbeds.gas.pbt`) the frontier is a hyperparameter that PBT
+  mutates.
 - :class:`Linear`: from 0 to ``L − 1`` between two step counts.
 - :class:`Triggered`: one level further each time the agent's recent performance (the mean
   return of its last ``window`` episodes) reaches ``threshold``, at most once per ``window``

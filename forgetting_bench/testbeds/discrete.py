@@ -436,6 +436,7 @@ def _run(
             with Checkpoints(work_dir / CHECKPOINTS).write(step) as directory:
                 config.family.save(model, directory)
                 record.save(directory)
+    model.logger.close()  # its files, now rather than at garbage collection
     metrics = pd.DataFrame(record.rows)
     return RunResult(
         metrics=metrics,

@@ -12,7 +12,7 @@ the agent is :class:`~forgetting_bench.agents.gas.GASPolicy` on
 - ``scratch`` acts at the finest level from the start (the baseline: the same policy, no growth);
 - ``gas`` moves its frontier from level 0 to the finest by its ``schedule``: ``linear`` over
   ``grow_until`` of the steps, ``triggered`` by the mean return, or ``pbt``, a Ray Tune
-  population (:mod:`forgetting_bench.gas.pbt`); ``keep`` of the mixture stays on level 0.
+  population (:mod:`forgetting_bench.testbeds.gas.pbt`); ``keep`` of the mixture stays on level 0.
 
 Every ``eval_every`` steps the run records (``metrics.csv``) ``level<ℓ>``, the success of
 ``eval_episodes`` episodes acted at level ℓ alone (sampled from its pooled distribution, the
@@ -262,7 +262,7 @@ def run_gas(
     caller's count restored on return)."""
     check(config, method)
     if method.name == "gas" and method.params["schedule"] == "pbt":
-        from forgetting_bench.gas.pbt import run_pbt
+        from forgetting_bench.testbeds.gas.pbt import run_pbt
 
         return run_pbt(config, seed, method, work_dir)
     with torch_threads(config.threads):
@@ -290,6 +290,7 @@ def _run(config: GASConfig, seed: int, method: MethodConfig, work_dir: Path | No
             with Checkpoints(work_dir / CHECKPOINTS).write(step) as directory:
                 cell.save(directory)
                 record.save(directory)
+    model.logger.close()  # its files, now rather than at garbage collection
     metrics = pd.DataFrame(record.rows)
     return RunResult(metrics=metrics, summary=summary(metrics, config.levels.levels))
 

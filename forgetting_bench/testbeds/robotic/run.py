@@ -370,6 +370,7 @@ class _Cell:
                 self.record.save(directory)
 
     def result(self) -> RunResult:
+        self.learner.model.logger.close()  # its files, now rather than at garbage collection
         metrics = pd.DataFrame(self.record.rows)
         return RunResult(
             metrics=metrics,
