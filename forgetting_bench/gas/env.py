@@ -97,8 +97,7 @@ class GrowingActions(gym.Wrapper):
             allowed = self._level_masks[self._level]
             if self._masked:
                 allowed = allowed & np.asarray(self.env.unwrapped.action_masks(), bool)  # type: ignore[attr-defined]
-            offsets = np.concatenate([[0], np.cumsum(self.levels.space.nvec)[:-1]])
-            if not allowed[offsets + fine].all():
+            if not allowed[self.levels.offsets + fine].all():
                 raise ValueError(
                     f"action {fine.tolist()} is not one of level {self._level}'s valid actions"
                 )

@@ -201,8 +201,16 @@ class Levels:
         """``(Σ n_L,)``: which fine indices of each part (concatenated) ``level`` may take."""
         return np.concatenate([p.mask(level) for p in self.parts])
 
+    @cached_property
+    def _finest_values(self) -> tuple[np.ndarray, ...]:
+        return tuple(p.values(-1) for p in self.parts)
+
+    @cached_property
+    def offsets(self) -> np.ndarray:
+        """``(parts,)``: where each part's fine indices start in :meth:`mask`'s vector."""
+        return np.concatenate([[0], np.cumsum(self.space.nvec)[:-1]])
+
     def action(self, fine: np.ndarray) -> np.ndarray:
         """The environment's action for fine indices ``(parts,)``: the parts' values, joined."""
-        return np.concatenate(
-            [p.values(-1)[i] for p, i in zip(self.parts, np.asarray(fine), strict=True)]
-        )
+        values = zip(self._finest_values, np.asarray(fine), strict=True)
+        return np.concatenate([v[i] for v, i in values])

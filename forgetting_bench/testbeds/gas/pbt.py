@@ -80,11 +80,7 @@ def _member(hyper: dict[str, Any], config: GASConfig, seed: int, keep: float) ->
     model._setup_lr_schedule()
     model.set_logger(Logger(None, []))
     while step <= config.steps:
-        ended = len(cell.growth.returns)
-        if step > 0:
-            cell.learn(step // config.eval_every, first=step == config.eval_every)
-        row = cell.evaluate(step, cell.growth.returns[ended:])
-        row |= {"learning_rate": lr, "member": index}
+        row = cell.advance(step) | {"learning_rate": lr, "member": index}
         record.add(row, None)
         score = 0.0 if np.isnan(row["return"]) else row["return"]
         with tempfile.TemporaryDirectory() as directory:

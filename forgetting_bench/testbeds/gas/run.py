@@ -242,6 +242,14 @@ class Cell:
         self.growth.update(self.env, self.model.num_timesteps)  # the chunk's first levels
         PPO_FAMILY.learn(self.model, self.config.eval_every, seed, first, self.growth)
 
+    def advance(self, step: int) -> dict[str, Any]:
+        """Train the chunk that ends at ``step`` (none at 0), then its metrics row."""
+        ended = len(self.growth.returns)
+        if step > 0:
+            every = self.config.eval_every
+            self.learn(step // every, first=step == every)
+        return self.evaluate(step, self.growth.returns[ended:])
+
     def evaluate(self, step: int, returns: list[float]) -> dict[str, Any]:
         config = self.config
         row: dict[str, Any] = {"step": step}
@@ -277,10 +285,7 @@ def _run(config: GASConfig, seed: int, method: MethodConfig, work_dir: Path | No
     assert model is not None
     model.set_logger(make_logger(work_dir / SB3_LOG) if work_dir is not None else Logger(None, []))
     for step in range(first, config.steps + 1, config.eval_every):
-        ended = len(cell.growth.returns)
-        if step > 0:
-            cell.learn(step // config.eval_every, first=step == config.eval_every)
-        row = cell.evaluate(step, cell.growth.returns[ended:])
+        row = cell.advance(step)
         record.add(row, None)
         if work_dir is None:
             continue
