@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
 import platform
 import subprocess
 from datetime import UTC, datetime
@@ -81,10 +82,23 @@ def git_commit(path: Path) -> str | None:
     return commit + ("+dirty" if dirty else "")
 
 
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's model name (Linux's ``/proc/cpuinfo``), else what :mod:`platform` knows."""
+    try:
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 @functools.cache
 def system_info() -> dict[str, Any]:
-    """Python, platform, versions of the packages that shape the numbers, the git commit and
-    the fingerprint of the package's code (:func:`~forgetting_bench.provenance.code_fingerprint`).
+    """Python, platform, the CPU (model and cores: timings are comparable only on the same),
+    versions of the packages that shape the numbers, the git commit and the fingerprint of the
+    package's code (:func:`~forgetting_bench.provenance.code_fingerprint`).
 
     Taken once per process, at its first cell: a worker keeps the code it imported, so later
     edits of the source tree must not be credited to its later cells. (Do not mutate.)"""
@@ -97,6 +111,8 @@ def system_info() -> dict[str, Any]:
     return {
         "python": platform.python_version(),
         "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "cpus": os.cpu_count(),
         "packages": versions,
         "git_commit": git_commit(PACKAGE),
         "code": code_fingerprint(),
