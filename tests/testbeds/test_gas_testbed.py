@@ -12,6 +12,7 @@ import pytest
 
 from forgetting_bench.errors import ConfigError
 from forgetting_bench.testbeds.gas.run import GASConfig, check, run_gas
+from forgetting_bench.testbeds.robotic.metaworld_stages import ScriptedExpert
 
 TINY = dict(steps=512, eval_every=256, n_envs=2, n_steps=128, eval_episodes=2, max_steps=40,
             width=16, depth=1)  # fmt: skip
@@ -51,6 +52,24 @@ def test_a_metaworld_stage_with_discretised_actions(make_method) -> None:
     assert list(metrics) == ["step", "level0", "level1", "success", "frontier", "return"]
 
 
+@pytest.mark.parametrize("reward", ["task", "success"])
+def test_a_metaworld_stage_rewards_success_alone_when_asked(reward: str) -> None:
+    config = GASConfig(task="drawer-close-v3", reward=reward, **{**TINY, "max_steps": 200})
+    env, expert = config.make_task(), ScriptedExpert("drawer-close-v3")
+    obs, _ = env.reset(seed=0)
+    rewards, terminated, info = [], False, {}
+    while not terminated:
+        obs, r, terminated, truncated, info = env.step(expert(obs))
+        rewards.append(r)
+        assert not truncated
+    assert info["success"]  # the episode ends on the step that succeeds
+    t = len(rewards)
+    if reward == "success":
+        assert rewards == [0.0] * (t - 1) + [pytest.approx(1 - 0.9 * t / config.max_steps)]
+    else:  # Meta-World's shaping: positive before success
+        assert min(rewards[:-1]) > 0
+
+
 @pytest.mark.parametrize(
     ("values", "message"),
     [
@@ -58,6 +77,7 @@ def test_a_metaworld_stage_with_discretised_actions(make_method) -> None:
         (dict(holds=(8, 4)), "holds"),
         (dict(task="reach-v9"), "reach-v9"),
         (dict(eval_every=300), "eval_every=300"),
+        (dict(reward="dense"), "reward='dense'"),
     ],
 )
 def test_bad_settings_are_refused_in_one_line(values: dict, message: str) -> None:

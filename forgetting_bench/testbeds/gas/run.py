@@ -3,7 +3,10 @@ finest level alone (``scratch``) or growing it from coarse to fine (``gas``), ev
 success measured along the way.
 
 The task (:attr:`GASConfig.task`) is :class:`~.point.PointReachEnv` (``point``) or a Meta-World
-v3 task (its id: the episode ends on success or after ``max_steps``, Meta-World's dense reward).
+v3 task (its id: the episode ends on success or after ``max_steps``), with its own reward
+(``reward = "task"``: Meta-World's dense shaping, PointReach's sparse one) or the success reward
+(``"success"``: ``1 − 0.9 · t / max_steps`` on the step ``t`` that succeeds, else 0, as
+PointReach's and MiniGrid's), which makes a Meta-World stage a sparse-reward exploration task.
 Each action dimension is discretised into the nested ``bins`` (2 → 3 → 5 → 9 → 17 by default),
 and an action at level ℓ is held ``holds[ℓ]`` steps (:class:`~forgetting_bench.gas.levels.Levels`);
 the agent is :class:`~forgetting_bench.agents.gas.GASPolicy` on
@@ -29,7 +32,7 @@ import json
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -83,6 +86,9 @@ class GASConfig:
     """Environment steps an action of each level is held."""
     max_steps: int = 200
     """The episode's time limit (environment steps)."""
+    reward: Literal["task", "success"] = "task"
+    """``task``: the task's own reward (Meta-World's dense one); ``success``: only a success
+    is rewarded (module docstring)."""
     steps: int = 204_800
     """Training environment steps (all environments together)."""
     eval_every: int = 10_240
@@ -108,16 +114,20 @@ class GASConfig:
         require(self.learning_rate > 0, f"invalid learning_rate={self.learning_rate}; valid: > 0")
         if self.task != "point":
             check_task(self.task)
+        require(
+            self.reward in ("task", "success"),
+            f"invalid reward={self.reward!r}; valid: 'task', 'success'",
+        )
         require_whole_rollouts(self)
         Levels.box(gym.spaces.Box(-1, 1, (1,), np.float32), self.bins, self.holds)
 
     def make_task(self) -> gym.Env:
         if self.task == "point":
-            return PointReachEnv(max_steps=self.max_steps)
+            return PointReachEnv(max_steps=self.max_steps)  # its reward is the success reward
         from forgetting_bench.testbeds.robotic.metaworld_stages import MetaWorldStage
 
-        return SuccessEnds(TimeLimit(MetaWorldStage(self.task, max_steps=self.max_steps),
-                                     self.max_steps))  # fmt: skip
+        stage = TimeLimit(MetaWorldStage(self.task, max_steps=self.max_steps), self.max_steps)
+        return SuccessEnds(stage, self.max_steps if self.reward == "success" else None)
 
     @cached_property
     def levels(self) -> Levels:
@@ -151,11 +161,26 @@ class GASConfig:
 
 
 class SuccessEnds(gym.Wrapper):
-    """Ends an episode (terminated) on the step that reports ``info["success"]``."""
+    """Ends an episode (terminated) on the step that reports ``info["success"]``; with
+    ``success_reward = T`` the reward is ``1 − 0.9 · t / T`` on that step ``t`` and 0 on every
+    other step, in place of the environment's."""
+
+    def __init__(self, env: gym.Env, success_reward: int | None = None) -> None:
+        super().__init__(env)
+        self.success_reward = success_reward
+        self._steps = 0
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        self._steps = 0
+        return self.env.reset(**kwargs)
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated or bool(info.get("success")), truncated, info
+        self._steps += 1
+        success = bool(info.get("success"))
+        if self.success_reward is not None:
+            reward = 1.0 - 0.9 * self._steps / self.success_reward if success else 0.0
+        return obs, reward, terminated or success, truncated, info
 
 
 def check(config: GASConfig, method: MethodConfig) -> None:
