@@ -203,12 +203,13 @@ def vector_env(make: Callable[[], gym.Env], n_envs: int) -> VecEnv:
 def success_rate(model: Any, episodes: Iterable[tuple[gym.Env, np.ndarray]]) -> float:
     """The fraction of ``episodes`` (an env just reset or restored, and its observation; each
     taken from the iterable once the one before has been played) that the stochastic policy of
-    ``model`` plays to ``info["success"]``."""
+    ``model`` plays to ``info["success"]`` (a ``Discrete`` action is stepped as an ``int``)."""
     solved = played = 0
     for env, obs in episodes:
         done, info = False, {}
         while not done:
-            action = int(model.predict(obs, deterministic=False)[0])
+            action = model.predict(obs, deterministic=False)[0]
+            action = action.item() if action.ndim == 0 else action
             obs, _, terminated, truncated, info = env.step(action)
             done = terminated or truncated
         solved += bool(info.get("success"))

@@ -58,6 +58,7 @@ from forgetting_bench.runs.resume import start_or_resume
 from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_text
+from forgetting_bench.testbeds.discrete import seeded_starts, success_rate
 from forgetting_bench.testbeds.gas.point import PointReachEnv
 from forgetting_bench.testbeds.robotic.metaworld_stages import check_task
 from forgetting_bench.threads import torch_threads
@@ -219,21 +220,6 @@ def resolved(config: GASConfig) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def level_success(model: Any, env: GrowingActions, seed: int, purpose: str, n: int) -> float:
-    """The fraction of ``n`` episodes of ``env`` (episode ``i`` seeded ``(seed, purpose, i)``)
-    that ``model``'s stochastic policy ends with ``info["success"]``."""
-    solved = 0
-    for i in range(n):
-        obs, _ = env.reset(seed=derive_seed(seed, purpose, i))
-        done, info = False, {}
-        while not done:
-            action = model.predict(obs, deterministic=False)[0]
-            obs, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
-        solved += bool(info.get("success"))
-    return solved / n
-
-
 class Cell:
     """One run's agent, schedule and evaluation environments (a PBT member is one too)."""
 
@@ -280,8 +266,8 @@ class Cell:
         row: dict[str, Any] = {"step": step}
         for k, env in enumerate(self.eval_envs):
             purpose = f"gas/evaluation/level{k}"
-            row[f"level{k}"] = level_success(self.model, env, self.seed, purpose,
-                                             config.eval_episodes)  # fmt: skip
+            starts = seeded_starts(env, self.seed, purpose, config.eval_episodes)
+            row[f"level{k}"] = success_rate(self.model, starts)
         row["success"] = row[f"level{len(self.eval_envs) - 1}"]
         row["frontier"] = self.growth.frontier
         row["return"] = float(np.mean(returns)) if returns else np.nan
