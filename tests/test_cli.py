@@ -100,8 +100,8 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
     [
         (
             ["run", "nope", "--out", "{out}"],
-            "unknown matrix 'nope'; known: babyai, bc-memory, gas, main, minigrid, montezuma, "
-            "nethack, network-size, "
+            "unknown matrix 'nope'; known: babyai, bc-memory, gas, gas-metaworld, main, minigrid, "
+            "montezuma, nethack, network-size, "
             "other-sequences, ppo, prefix, ptgm, ptgm-ablations, reset-last-layer, toy, vpt, "
             "vpt-ppo",
         ),
