@@ -16,7 +16,8 @@ coefficients are a ``(S, 1)`` vector. Batches, action noise and random warm-up a
 from each member's own generators (its replay sampler and noise generator are seeded from the
 member's episode seed at each :meth:`learn`, its warm-up actions from its action space). Seed k
 of a batch is an SAC run of seed k, not the bit-identical one: the unbatched agent draws from
-the process-wide generators, and float sums round in another order.
+the process-wide generators, and float sums round in another order. Given the batch's draws, SB3's
+``learn`` of seed k alone follows it to float rounding (a test, with and without episodic memory).
 
 The update is SB3 2.9's ``SAC.train`` (:mod:`forgetting_bench.agents.sac`, the project's
 regularised copy) for a batch of seeds, step for step: the entropy coefficient's step, the

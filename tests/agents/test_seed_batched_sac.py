@@ -15,12 +15,13 @@ from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
 from forgetting_bench.agents.networks import CWSACPolicy
 from forgetting_bench.agents.sac import RegularisedSAC
 from forgetting_bench.agents.seed_adam import stack_adam, unstack_adam
-from forgetting_bench.agents.seed_batched_sac import SeedBatchedSAC
+from forgetting_bench.agents.seed_batched_sac import SeedBatchedSAC, _draw
 from forgetting_bench.agents.seed_networks import SeedActor, SeedCritic
 from forgetting_bench.agents.training_state import load_training_state, save_training_state
 from forgetting_bench.errors import ConfigError
 from forgetting_bench.regularisers import EWC, L2, BehaviouralCloning, KLToPrior
 from forgetting_bench.regularisers.base import PretrainData
+from forgetting_bench.seeding import derive_seed
 
 
 class Reach(gym.Env):
@@ -283,3 +284,72 @@ def test_seed_adam_steps_each_seed_as_its_own_adam_at_its_own_step() -> None:
     (state,) = fresh.state.values()
     assert float(state["step"]) == 8
     torch.testing.assert_close(state["exp_avg"], adams[1].state[params[1]]["exp_avg"])
+
+
+@pytest.mark.parametrize("memory", [False, True], ids=["replay", "episodic-memory"])
+def test_a_batched_seed_follows_its_unbatched_run_given_the_same_random_draws(
+    memory, monkeypatch
+) -> None:
+    """The whole loop, warm-up, collection, sampling and updates, of a batch of two seeds
+    against SB3's ``learn`` of seed 0 alone, the latter made to draw its replay batches and its
+    noise from the generators the batch gives seed 0: the same agent after 250 steps, but for
+    float rounding (in two chunks, as a cell learns between its evaluation points)."""
+    memory_kwargs = dict(protected_size=300)
+    settings = (
+        dict(replay_buffer_class=EpisodicMemoryBuffer, replay_buffer_kwargs=memory_kwargs)
+        if memory
+        else {}
+    )
+    agents = [member(0, **settings), member(0, **settings), member(1, **settings)]
+    if memory:  # transitions of a policy that steers right, rewarded as the task's
+        rng = np.random.default_rng(3)
+        obs = rng.uniform(-1, 1, (300, 4)).astype(np.float32)
+        obs[:, 2:] = np.eye(2)[(obs[:, 1] > 0).astype(int)]
+        next_obs = obs.copy()
+        next_obs[:, 0] = np.clip(obs[:, 0] + 0.25, -1, 1)
+        for agent in agents:
+            agent.replay_buffer.protect(
+                obs, next_obs, np.ones((300, 1)), -np.abs(obs[:, 1] - next_obs[:, 0]), np.zeros(300)
+            )
+    batch = SeedBatchedSAC([agents[1], agents[2]])
+    alone = agents[0]
+    for steps, seeds, first in ((150, [21, 22], True), (100, [23, 24], False)):  # two chunks
+        batch.learn(steps, seeds, first=first)
+        _learn_drawing_as_a_batch(alone, steps, seeds[0], first, monkeypatch)
+    batch.sync()
+
+    learnt = agents[1]
+    assert learnt.num_timesteps == alone.num_timesteps == 250
+    assert learnt._n_updates == alone._n_updates == 250 - alone.learning_starts
+    buffer = alone.replay_buffer
+    filled = slice(0, buffer.pos)
+    np.testing.assert_allclose(
+        learnt.replay_buffer.actions[filled], buffer.actions[filled], atol=1e-4, rtol=0
+    )
+    for network in ("actor", "critic", "critic_target"):
+        own = dict(getattr(alone, network).named_parameters())
+        for name, value in getattr(learnt, network).named_parameters():
+            torch.testing.assert_close(value, own[name], atol=1e-4, rtol=1e-3)
+    torch.testing.assert_close(learnt.log_ent_coef, alone.log_ent_coef, atol=1e-5, rtol=1e-4)
+
+
+def _learn_drawing_as_a_batch(
+    agent: RegularisedSAC, steps: int, episode_seed: int, first: bool, monkeypatch
+) -> None:
+    """SB3's ``learn`` of a chunk, its replay batches and noise drawn from the generators a
+    :class:`SeedBatchedSAC` derives from ``episode_seed``."""
+    noise = torch.Generator().manual_seed(derive_seed(episode_seed, "sac-noise"))
+    sampler = np.random.default_rng(derive_seed(episode_seed, "sac-replay"))
+    buffer = agent.replay_buffer
+    monkeypatch.setattr(
+        buffer, "sample", lambda n, env=None: buffer._get_samples(_draw(buffer, sampler, n))
+    )
+    monkeypatch.setattr(
+        normal, "_standard_normal", lambda shape, **_: torch.randn(shape, generator=noise)
+    )
+    start = 0 if first else agent.num_timesteps
+    for _ in range(min(steps, max(0, agent.learning_starts - start))):
+        torch.randn((1, 1), generator=noise)  # the batch draws an action's noise at warm-up too
+    agent.env.seed(episode_seed)
+    agent._last_obs = None  # type: ignore[assignment]
+    agent.learn(steps, reset_num_timesteps=first)
