@@ -125,6 +125,15 @@ def require_positive(config: object, *names: str) -> None:
         require(value >= 1, f"invalid {name}={value!r}; valid: >= 1")
 
 
+def require_choices(config: Any) -> None:
+    """:func:`require` each ``Literal`` field of dataclass ``config`` to hold one of its
+    choices (:func:`from_mapping` checks a mapping's; this, a config built in Python)."""
+    hints = typing.get_type_hints(type(config))
+    for field in dataclasses.fields(config):
+        if typing.get_origin(hints[field.name]) is typing.Literal:
+            coerce(field.name, getattr(config, field.name), hints[field.name])
+
+
 def require_whole_rollouts(config: Any) -> None:
     """:func:`require` an on-policy config's ``eval_every`` to be whole rollouts (``n_envs ×
     n_steps``) and its ``steps`` whole chunks of ``eval_every``."""

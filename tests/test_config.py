@@ -1,12 +1,15 @@
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Literal
 
 import pytest
 
-from forgetting_bench.config import field_docs, from_mapping, require, to_dict
+from forgetting_bench.config import field_docs, from_mapping, require, require_choices, to_dict
 from forgetting_bench.errors import ConfigError, UnknownNameError
+from forgetting_bench.testbeds.minigrid.run import MiniGridConfig
+from forgetting_bench.testbeds.robotic.run import RoboticConfig
 
 
 @dataclass(frozen=True)
@@ -22,6 +25,7 @@ class Example:
 
     def __post_init__(self) -> None:
         require(self.n >= 1, f"n must be >= 1, got {self.n}")
+        require_choices(self)
 
 
 def test_field_docs_reads_attribute_docstrings() -> None:
@@ -61,3 +65,19 @@ def test_from_mapping_rejects_bad_values_with_one_clear_message(values: dict, me
 def test_unknown_name_error_lists_known_names_sorted() -> None:
     error = UnknownNameError("sequence", "mian", ["main", "alt"])
     assert str(error) == "unknown sequence 'mian'; known: alt, main"
+
+
+@pytest.mark.parametrize(
+    ("build", "message"),
+    [
+        (lambda: Example(mode="c"), "invalid value 'c' for 'mode'; valid: a, b"),
+        (
+            lambda: RoboticConfig(reset_last_layer="critic"),
+            "invalid value 'critic' for 'reset_last_layer'; valid: none, actor+critic, actor",
+        ),
+        (lambda: MiniGridConfig(observation="pixels"), "for 'observation'; valid: pose, view"),
+    ],
+)
+def test_a_config_built_in_python_refuses_a_choice_outside_its_literal(build, message) -> None:
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        build()

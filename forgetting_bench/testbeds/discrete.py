@@ -52,7 +52,12 @@ from stable_baselines3.common.vec_env import VecEnv
 from forgetting_bench import registry
 from forgetting_bench.agents.families import PPO_FAMILY, PPOFamily
 from forgetting_bench.agents.sb3_logging import make_logger
-from forgetting_bench.config import require, require_positive, require_whole_rollouts
+from forgetting_bench.config import (
+    require,
+    require_choices,
+    require_positive,
+    require_whole_rollouts,
+)
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.forgetting import forgetting
 from forgetting_bench.metrics.probes import kl_from_prior
@@ -125,6 +130,7 @@ class DiscreteConfig(ABC):
         require_positive(self, "width", "depth", "n_envs", "n_steps", "steps", "eval_every",
                          "eval_episodes", "probe_states", "threads")  # fmt: skip
         require_whole_rollouts(self)
+        require_choices(self)
 
     @property
     @abstractmethod

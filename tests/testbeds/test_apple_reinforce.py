@@ -206,7 +206,7 @@ def test_summarise_seeds_matches_per_seed_runs() -> None:
         ({"max_steps": 0}, "max_steps=0"),
         ({"gamma": 1.5}, "gamma=1.5"),
         ({"lr": 0.0}, "lr=0.0"),
-        ({"optimizer": "rmsprop"}, "optimizer='rmsprop'; valid: sgd, adam"),
+        ({"optimizer": "rmsprop"}, "invalid value 'rmsprop' for 'optimizer'; valid: sgd, adam"),
         ({"update_every": 0}, "update_every=0"),
         ({"eval_every": 15}, "eval_every=15; valid: a positive multiple of update_every=10"),
         ({"pretrain_episodes": -10}, "pretrain_episodes=-10"),

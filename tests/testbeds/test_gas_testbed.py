@@ -77,7 +77,7 @@ def test_a_metaworld_stage_rewards_success_alone_when_asked(reward: str) -> None
         (dict(holds=(8, 4)), "holds"),
         (dict(task="reach-v9"), "reach-v9"),
         (dict(eval_every=300), "eval_every=300"),
-        (dict(reward="dense"), "reward='dense'"),
+        (dict(reward="dense"), "invalid value 'dense' for 'reward'; valid: task, success"),
     ],
 )
 def test_bad_settings_are_refused_in_one_line(values: dict, message: str) -> None:

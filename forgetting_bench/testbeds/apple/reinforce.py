@@ -24,7 +24,7 @@ import torch
 from numpy.typing import NDArray
 from scipy.special import expit
 
-from forgetting_bench.config import require
+from forgetting_bench.config import require, require_choices
 from forgetting_bench.metrics.bootstrap import bootstrap_ci
 from forgetting_bench.metrics.forgetting import forgetting
 from forgetting_bench.runs.result import RunResult
@@ -72,10 +72,7 @@ class AppleConfig:
         require(self.max_steps >= 1, f"invalid max_steps={self.max_steps!r}; valid: >= 1")
         require(0 <= self.gamma <= 1, f"invalid gamma={self.gamma!r}; valid: 0 <= gamma <= 1")
         require(self.lr > 0, f"invalid lr={self.lr!r}; valid: a number > 0")
-        require(
-            self.optimizer in ("sgd", "adam"),
-            f"invalid optimizer={self.optimizer!r}; valid: sgd, adam",
-        )
+        require_choices(self)
         require(self.update_every >= 1, f"invalid update_every={self.update_every!r}; valid: >= 1")
         require(
             self.eval_every >= 1 and self.eval_every % self.update_every == 0,

@@ -47,7 +47,12 @@ from forgetting_bench.agents.families import PPO_FAMILY
 from forgetting_bench.agents.gas import GASPolicy, GrowthCallback
 from forgetting_bench.agents.ppo import RegularisedPPO
 from forgetting_bench.agents.sb3_logging import make_logger
-from forgetting_bench.config import require, require_positive, require_whole_rollouts
+from forgetting_bench.config import (
+    require,
+    require_choices,
+    require_positive,
+    require_whole_rollouts,
+)
 from forgetting_bench.gas.env import GrowingActions
 from forgetting_bench.gas.levels import Levels
 from forgetting_bench.gas.schedules import Fixed, Linear, Schedule, Triggered
@@ -115,10 +120,7 @@ class GASConfig:
         require(self.learning_rate > 0, f"invalid learning_rate={self.learning_rate}; valid: > 0")
         if self.task != "point":
             check_task(self.task)
-        require(
-            self.reward in ("task", "success"),
-            f"invalid reward={self.reward!r}; valid: 'task', 'success'",
-        )
+        require_choices(self)
         require_whole_rollouts(self)
         Levels.box(gym.spaces.Box(-1, 1, (1,), np.float32), self.bins, self.holds)
 

@@ -53,7 +53,7 @@ from forgetting_bench.agents.families import AgentFamily
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
 from forgetting_bench.agents.sb3_logging import make_logger
 from forgetting_bench.agents.seed_batched_sac import SeedBatchedSAC
-from forgetting_bench.config import require
+from forgetting_bench.config import require, require_choices, require_positive
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.cka import linear_cka
 from forgetting_bench.metrics.forgetting import forgetting
@@ -146,12 +146,10 @@ class RoboticConfig:
 
     def __post_init__(self) -> None:
         load_sequence(self.sequence)
-        for name in ("steps", "eval_every", "eval_episodes", "width", "depth", "pretrain_episodes",
-                     "pretrain_epochs", "buffer_size", "n_steps",
-                     "probe_states", "threads"):  # fmt: skip
-            require(
-                getattr(self, name) >= 1, f"invalid {name}={getattr(self, name)!r}; valid: >= 1"
-            )
+        require_choices(self)
+        require_positive(self, "steps", "eval_every", "eval_episodes", "width", "depth",
+                         "pretrain_episodes", "pretrain_epochs", "buffer_size", "n_steps",
+                         "probe_states", "threads")  # fmt: skip
         require(
             self.steps % self.eval_every == 0,
             f"invalid steps={self.steps}; valid: a multiple of eval_every={self.eval_every}",
