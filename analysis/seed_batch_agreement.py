@@ -25,7 +25,7 @@ import pandas as pd
 from scipy import stats
 
 from forgetting_bench.errors import ForgettingBenchError
-from forgetting_bench.metrics.bootstrap import bootstrap_ci
+from forgetting_bench.metrics.bootstrap import bootstrap_ci, bootstrap_difference
 from forgetting_bench.report.results import Results, load_results
 
 MEASURES = ("success", "all_solved", "stage0", "stage1")
@@ -51,15 +51,11 @@ def interval(values: np.ndarray) -> tuple[float, float, float]:
 
 def difference(b: np.ndarray, s: np.ndarray) -> tuple[float, float, float, float]:
     """``mean(b) − mean(s)``, its 90% two-sample percentile bootstrap CI, and Welch's p."""
-    result = stats.bootstrap(
-        (b, s), lambda x, y, axis: x.mean(axis=axis) - y.mean(axis=axis), n_resamples=4000,
-        confidence_level=0.9, method="percentile", vectorized=True, rng=np.random.default_rng(0),
-    )  # fmt: skip
-    ci = result.confidence_interval
+    ci = bootstrap_difference(b, s)
     with warnings.catch_warnings():  # NaN, with a warning, when both samples are constant
         warnings.simplefilter("ignore", RuntimeWarning)
         p = stats.ttest_ind(b, s, equal_var=False).pvalue
-    return float(b.mean() - s.mean()), float(ci.low), float(ci.high), float(p)
+    return float(ci.estimate), float(ci.low), float(ci.high), float(p)
 
 
 def compare(batched: pd.DataFrame, separate: pd.DataFrame) -> list[str]:

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forgetting_bench.metrics.bootstrap import bootstrap_ci
+from forgetting_bench.metrics.bootstrap import bootstrap_ci, bootstrap_difference
 
 
 def test_the_interval_of_a_constant_is_that_constant() -> None:
@@ -42,3 +42,17 @@ def test_trailing_axes_are_independent_and_one_seed_has_no_interval() -> None:
     assert np.isnan(single.low).all() and np.isnan(single.high).all()
     with pytest.raises(ValueError, match="at least one seed"):
         bootstrap_ci([])
+
+
+def test_a_difference_resamples_each_group_on_its_own() -> None:
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(0.6, 0.1, size=10), rng.normal(0.4, 0.2, size=14)
+    iv = bootstrap_difference(a, b)
+    assert iv.estimate == pytest.approx(a.mean() - b.mean())
+    resampled = np.random.default_rng(7).choice(a, size=(20000, 10)).mean(
+        axis=1
+    ) - np.random.default_rng(8).choice(b, size=(20000, 14)).mean(axis=1)
+    low, high = np.percentile(resampled, [5, 95])
+    assert iv.low == pytest.approx(low, abs=0.01) and iv.high == pytest.approx(high, abs=0.01)
+    with pytest.raises(ValueError, match="at least two seeds in each group, got 10 and 1"):
+        bootstrap_difference(a, [0.5])
