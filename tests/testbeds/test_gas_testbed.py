@@ -97,7 +97,8 @@ def test_bad_method_parameters_are_refused(make_method) -> None:
 def test_a_pbt_population_on_a_local_ray_cluster(tmp_path: Path, make_method) -> None:
     """Ray Tune's PBT over two members: they report every chunk, the bottom one copies the top
     one and mutates its learning rate (and frontier); the cell records the best member's row
-    at each step; a rerun restores the finished experiment and returns the same numbers."""
+    at each step; a rerun restores the finished experiment and returns the same numbers, and so
+    does a run from the start (synchronous PBT, seeded draws)."""
     config = GASConfig(**TINY)
     method = make_method("gas", schedule="pbt", population=2, perturb_every=1)
     result = run_gas(config, 0, method, work_dir=tmp_path)
@@ -112,3 +113,5 @@ def test_a_pbt_population_on_a_local_ray_cluster(tmp_path: Path, make_method) ->
     assert any(rate != config.learning_rate for rate in rates)  # mutated
     again = run_gas(config, 0, method, work_dir=tmp_path)
     pd.testing.assert_frame_equal(again.metrics, metrics)
+    anew = run_gas(config, 0, method, work_dir=tmp_path / "anew")
+    pd.testing.assert_frame_equal(anew.metrics, metrics)

@@ -2,8 +2,9 @@
 
 GAS (Farquhar et al., 2020) grows its action space under PBT (Jaderberg et al., 2017): each
 member of a population trains with its own *frontier* (the level its mixture is at,
-:func:`~forgetting_bench.gas.schedules.frontier_mixture`) and learning rate; every
-``perturb_every`` evaluation chunks, Ray Tune's
+:func:`~forgetting_bench.gas.schedules.frontier_mixture`) and learning rate. Every
+``perturb_every`` evaluation chunks, once every member has reported there (Tune's synchronous
+mode; Jaderberg et al., Appendix A.1), Ray Tune's
 :class:`~ray.tune.schedulers.PopulationBasedTraining` has the members in the bottom quarter by
 score copy a member of the top quarter (its weights, optimiser state and record, from its
 checkpoint) and mutate its hyperparameters: the frontier moves one level up or down (or, with
@@ -20,16 +21,25 @@ members' mean finest-level success. Every member trains ``steps`` steps, so the 
 compute is ``population`` times a cell's. Tune keeps the experiment in the run directory
 (``pbt/``): a rerun after a kill restores it and finishes the members from their last
 checkpoints. The members' episodes and evaluations are seeded from the cell's seed and their
-index; which member copies which depends on the order in which they report, so a PBT cell is
-not reproducible step for step as the others are.
+index, and the scheduler's draws (which member to copy, the mutations, a resampled learning
+rate) from the cell's seed. Ranking the whole population at once makes the copies independent
+of the order in which members report, so a PBT cell run from the start reproduces step for
+step. (Asynchronously, a member that reports before the others have is ranked among nobody: on
+a busy machine a population could go without a single copy.) A cell resumed after a kill
+continues from the members' checkpoints with fresh scheduler draws.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import json
+import math
 import os
+import random
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +104,24 @@ def _member(hyper: dict[str, Any], config: GASConfig, seed: int, keep: float) ->
         step += config.eval_every
 
 
+def _log_uniform(draws: random.Random, low: float, high: float) -> float:
+    return math.exp(draws.uniform(math.log(low), math.log(high)))
+
+
+@contextlib.contextmanager
+def _drawing_from(draws: random.Random) -> Iterator[None]:
+    """Tune's PBT makes its draws (which member to copy, the mutations) with the functions of
+    the ``random`` module, whose one generator other parts of Ray's driver also draw from, at
+    times that depend on scheduling; while Tune runs, its PBT module draws from ``draws``."""
+    from ray.tune.schedulers import pbt
+
+    pbt.random = draws
+    try:
+        yield
+    finally:
+        pbt.random = random
+
+
 def _member_name(trial: Any) -> str:
     return f"member{trial.config['member']}"
 
@@ -126,12 +154,14 @@ def _run(
     from ray import tune
     from ray.tune.schedulers import PopulationBasedTraining
 
+    draws = random.Random(derive_seed(seed, "gas/pbt/scheduler"))
     scheduler = PopulationBasedTraining(
         time_attr="training_iteration",
         perturbation_interval=method.params["perturb_every"],
+        synch=True,
         hyperparam_mutations={
             "frontier": list(range(levels)),
-            "learning_rate": tune.loguniform(*LR_RANGE),
+            "learning_rate": functools.partial(_log_uniform, draws, *LR_RANGE),
         },
     )
     trainable = tune.with_resources(
@@ -162,7 +192,8 @@ def _run(
                 checkpoint_config=tune.CheckpointConfig(num_to_keep=3),
             ),
         )
-    grid = tuner.fit()
+    with _drawing_from(draws):
+        grid = tuner.fit()
     if grid.errors:
         raise RuntimeError(f"PBT: {len(grid.errors)} members failed; first: {grid.errors[0]}")
     return _population_result([r.metrics_dataframe for r in grid], levels)
