@@ -18,6 +18,7 @@ import argparse
 import hashlib
 import json
 import platform
+import sys
 import tempfile
 import time
 import zipfile
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from forgetting_bench.errors import ForgettingBenchError
 from forgetting_bench.experiment.matrix import load_matrix
 from forgetting_bench.testbeds.robotic.pretrained import pretrain
 
@@ -45,8 +47,15 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (cells use 1)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    matrix, preset = load_matrix(args.matrix)
-    cell = next(c for c in matrix.cells(preset) if c.testbed == "robotic" and c.seed == args.seed)
+    try:
+        matrix, preset = load_matrix(args.matrix)
+        robotic = [c for c in matrix.cells(preset) if c.testbed == "robotic"]
+    except ForgettingBenchError as error:
+        sys.exit(f"error: {error}")
+    cell = next((c for c in robotic if c.seed == args.seed), None)
+    if cell is None:
+        seeds = ", ".join(map(str, sorted({c.seed for c in robotic}))) or "none (no robotic cells)"
+        sys.exit(f"error: no robotic cell of seed {args.seed} in {args.matrix}; seeds: {seeds}")
     config = cell.config.pretrain_config(cell.seed)
     with tempfile.TemporaryDirectory() as cache:
         start = time.perf_counter()
