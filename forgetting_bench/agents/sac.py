@@ -11,6 +11,8 @@ pre-training data) to every regulariser; ``end_finetuning()`` closes the phase.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
@@ -29,12 +31,52 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
         ``replaces_entropy = True`` (KL-to-prior in VPT mode) is active, the entropy terms are
         off: α is 0 in the actor loss and in the critic's target (``train/ent_coef`` logs 0),
         and an automatic α is not learned (it keeps its value for after the phase).
+    :param ent_coef_per_stage: one entropy coefficient α per stage of a stitched sequence,
+        each selected by the observation's stage one-hot (the multi-head network's), as Continual
+        World's SAC keeps one log α per task (Wołczyk et al. 2021, its ``all_log_alpha``), learnt from that stage's samples
+        alone: a stage whose policy is already narrow (π_pre's) keeps its own α while a new
+        stage's starts from ``ent_coef``'s initial value. Needs ``ent_coef="auto"`` and a policy
+        whose actor has ``one_hot_start`` and ``n_heads`` (:class:`~.networks.CWSACPolicy`).
     :param kwargs: everything else is SB3's ``SAC`` (same names, units and defaults).
 
     Logged per gradient step, averaged over a ``train`` call: SB3's ``train/*`` keys, and
-    ``reg/<name>`` (actor) or ``reg/critic_<name>`` (critic) for every regulariser. Saving and
-    loading: see :mod:`forgetting_bench.agents.regularised`.
+    ``reg/<name>`` (actor) or ``reg/critic_<name>`` (critic) for every regulariser, and with
+    ``ent_coef_per_stage`` ``train/ent_coef_stage<k>`` (``train/ent_coef`` is then the batch's
+    mean α). Saving and loading: see :mod:`forgetting_bench.agents.regularised`.
     """
+
+    def __init__(self, *args: Any, ent_coef_per_stage: bool = False, **kwargs: Any) -> None:
+        self.ent_coef_per_stage = ent_coef_per_stage
+        super().__init__(*args, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if not self.ent_coef_per_stage:
+            return
+        actor = self.policy.actor
+        if self.log_ent_coef is None or not hasattr(actor, "n_heads"):
+            raise ValueError(
+                "ent_coef_per_stage needs ent_coef='auto' and a multi-head actor (CWSACPolicy); "
+                f"got ent_coef={self.ent_coef!r} and {type(actor).__name__}"
+            )
+        initial = self.log_ent_coef.detach().repeat(actor.n_heads)
+        self.log_ent_coef = initial.requires_grad_(True)
+        self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1))
+
+    def _log_ent_coef(self, observations: th.Tensor) -> th.Tensor:
+        """log α of every state: ``(n, 1)``, its stage's (one α per stage), or SB3's ``(1,)``."""
+        assert self.log_ent_coef is not None
+        if not self.ent_coef_per_stage:
+            return self.log_ent_coef
+        actor = self.policy.actor
+        one_hot = observations[:, actor.one_hot_start : actor.one_hot_start + actor.n_heads]
+        return (one_hot.to(self.log_ent_coef.dtype) @ self.log_ent_coef).reshape(-1, 1)
+
+    def ent_coefs(self, observations: th.Tensor) -> th.Tensor:
+        """``(n,)`` the α that the next update would use at each of ``observations``."""
+        if self.log_ent_coef is None:
+            return self.ent_coef_tensor.expand(len(observations))
+        return th.exp(self._log_ent_coef(observations).detach()).expand(len(observations), 1)[:, 0]
 
     def network_for(self, reg: Regulariser) -> th.nn.Module:
         return self.actor if reg.target == "actor" else self.critic
@@ -89,16 +131,22 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
                 # Important: detach the variable from the graph
                 # so we don't change it with other losses
                 # see https://github.com/rail-berkeley/softlearning/issues/60
-                ent_coef = th.exp(self.log_ent_coef.detach())
+                log_ent_coef = self._log_ent_coef(replay_data.observations)  # [fb] per stage
+                ent_coef = th.exp(log_ent_coef.detach())  # [fb] log_ent_coef (per stage)
                 assert isinstance(self.target_entropy, float)
                 ent_coef_loss = -(
-                    self.log_ent_coef * (log_prob + self.target_entropy).detach()
+                    log_ent_coef * (log_prob + self.target_entropy).detach()  # [fb] per stage
                 ).mean()
                 ent_coef_losses.append(ent_coef_loss.item())
             else:
                 ent_coef = self.ent_coef_tensor
+            next_ent_coef = ent_coef  # [fb] the next states' α: their stages' (one per stage)
+            if self.ent_coef_per_stage and not replaces_entropy:  # [fb]
+                next_ent_coef = th.exp(
+                    self._log_ent_coef(replay_data.next_observations)
+                ).detach()  # [fb]
 
-            ent_coefs.append(ent_coef.item())
+            ent_coefs.append(ent_coef.mean().item())  # [fb] mean: per stage, one per sample
 
             # Optimize entropy coefficient, also called
             # entropy temperature or alpha in the paper
@@ -118,7 +166,7 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
                 )
                 next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
                 # add entropy term
-                next_q_values = next_q_values - ent_coef * next_log_prob.reshape(-1, 1)
+                next_q_values = next_q_values - next_ent_coef * next_log_prob.reshape(-1, 1)  # [fb]
                 # td error + entropy term
                 target_q_values = (
                     replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
@@ -176,3 +224,6 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
         for name, values in penalty_logs.items():  # [fb]
             self.logger.record(name, np.mean(values))  # [fb]
+        if self.ent_coef_per_stage:  # [fb]
+            for k, value in enumerate(th.exp(self.log_ent_coef.detach()).tolist()):  # [fb]
+                self.logger.record(f"train/ent_coef_stage{k}", value)  # [fb]

@@ -107,8 +107,14 @@ class SeedBatchedSAC:
         )
         self.target_entropy = float(first.target_entropy)
         self.learns_alpha = first.ent_coef_optimizer is not None
+        self.per_stage = getattr(first, "ent_coef_per_stage", False)
+        if any(getattr(m, "ent_coef_per_stage", False) != self.per_stage for m in members):
+            raise ValueError("seeds of one batch must all have, or all not have, one α per stage")
+        self.one_hot = slice(
+            first.actor.one_hot_start, first.actor.one_hot_start + first.actor.n_heads
+        )
         if self.learns_alpha:
-            stacked = torch.stack([m.log_ent_coef.detach() for m in members])  # (S, 1)
+            stacked = torch.stack([m.log_ent_coef.detach() for m in members])  # (S, 1 or H)
             self.log_alpha = nn.Parameter(stacked.to(self.device))
             self.alpha_optimizer = _stack_optimizer(
                 [m.ent_coef_optimizer for m in members],
@@ -181,25 +187,33 @@ class SeedBatchedSAC:
         obs, actions, next_obs, rewards, dones = self._sample()
         actions_pi, log_prob = self.actor.sample(obs, self._standard_normal(self.batch_size))
 
+        next_alpha = None
         if self._entropy_replaced():
             alpha = torch.zeros((self.n_seeds, 1, 1), device=self.device)
         elif self.learns_alpha:
-            alpha = self.log_alpha.detach().exp().unsqueeze(1)
-            alpha_loss = -(self.log_alpha.unsqueeze(1) * (log_prob + self.target_entropy).detach())
+            log_alpha = self._log_alpha(obs)
+            alpha = log_alpha.detach().exp()
+            if self.per_stage:  # the next states' α, before this step moves it (as SB3's)
+                next_alpha = self._log_alpha(next_obs).detach().exp()
+            alpha_loss = -(log_alpha * (log_prob + self.target_entropy).detach())
             self.alpha_optimizer.zero_grad(set_to_none=False)
             alpha_loss.mean(dim=(1, 2)).sum().backward()
             self.alpha_optimizer.step()
             self._log("train/ent_coef_loss", alpha_loss.detach().mean(dim=(1, 2)))
         else:
             alpha = self.log_alpha.exp().unsqueeze(1)
-        self._log("train/ent_coef", alpha.reshape(-1))
+        next_alpha = alpha if next_alpha is None else next_alpha
+        self._log("train/ent_coef", alpha.mean(dim=(1, 2)))
+        if self.per_stage:
+            for k, value in enumerate(self.log_alpha.detach().exp().unbind(1)):
+                self._log(f"train/ent_coef_stage{k}", value)
 
         with torch.no_grad():
             next_actions, next_log_prob = self.actor.sample(
                 next_obs, self._standard_normal(self.batch_size)
             )
             next_q = self.critic_target(next_obs, next_actions).min(dim=-1, keepdim=True).values
-            target_q = rewards + (1 - dones) * self.gamma * (next_q - alpha * next_log_prob)
+            target_q = rewards + (1 - dones) * self.gamma * (next_q - next_alpha * next_log_prob)
 
         current_q = self.critic(obs, actions)  # (S, B, n_critics)
         critic_loss = 0.5 * (current_q - target_q).square().mean(dim=1).sum(dim=-1)  # (S,)
@@ -264,6 +278,13 @@ class SeedBatchedSAC:
         for name in each[0]:
             self._log(name, torch.stack([p[name].detach().to(self.device) for p in each]))
         return torch.stack([sum(p.values()).to(self.device) for p in each])  # type: ignore[union-attr]
+
+    def _log_alpha(self, obs: Tensor) -> Tensor:
+        """log α of every seed's states, ``(S, B, 1)`` (its stage's, one α per stage) or
+        ``(S, 1, 1)`` (one α per seed)."""
+        if not self.per_stage:
+            return self.log_alpha.unsqueeze(1)
+        return (obs[..., self.one_hot] * self.log_alpha.unsqueeze(1)).sum(-1, keepdim=True)
 
     def _entropy_replaced(self) -> bool:
         return self.members[0]._entropy_replaced()

@@ -94,7 +94,47 @@ def retaining(seed: int) -> RegularisedSAC:
     return m
 
 
-@pytest.mark.parametrize("make", [member, retaining], ids=["plain", "regularised"])
+def per_stage(seed: int) -> RegularisedSAC:
+    """A member with one entropy coefficient per stage."""
+    return member(seed, ent_coef_per_stage=True)
+
+
+def test_one_alpha_per_stage_learns_from_its_own_stage_s_states_alone() -> None:
+    """With ``ent_coef_per_stage`` each stage's α gets a gradient from that stage's samples
+    only (here a batch of stage 0's), is the α of that stage's states, and is saved and loaded
+    as it is; without it, SB3's single α."""
+    agent = per_stage(0)
+    assert agent.log_ent_coef.shape == (2,)
+    agent.learn(150)
+    samples = agent.replay_buffer.sample(64)
+    stage0 = samples.observations[:, 2] == 1
+    only0 = ReplayBufferSamples(*(f if f is None else f[stage0] for f in samples))
+    agent.replay_buffer.sample = lambda *_, **__: only0
+    agent.train(gradient_steps=1, batch_size=32)
+    gradient = agent.log_ent_coef.grad  # of that step (SB3 zeroes it before each backward)
+    assert gradient[0] != 0 and gradient[1] == 0
+    obs = torch.tensor([[0.0, 0.5, 1.0, 0.0], [0.0, 0.5, 0.0, 1.0]])
+    torch.testing.assert_close(agent.ent_coefs(obs), agent.log_ent_coef.detach().exp())
+    loaded = RegularisedSAC.load(_saved(agent), env=Reach(), device="cpu")
+    assert loaded.ent_coef_per_stage
+    torch.testing.assert_close(loaded.log_ent_coef, agent.log_ent_coef)
+    assert member(0).log_ent_coef.shape == (1,)
+    with pytest.raises(ValueError, match="ent_coef_per_stage needs ent_coef='auto'"):
+        member(0, ent_coef_per_stage=True, ent_coef=0.1)
+
+
+def _saved(agent: RegularisedSAC):
+    import io
+
+    buffer = io.BytesIO()
+    agent.save(buffer)
+    buffer.seek(0)
+    return buffer
+
+
+@pytest.mark.parametrize(
+    "make", [member, retaining, per_stage], ids=["plain", "regularised", "per-stage alpha"]
+)
 def test_one_batched_gradient_step_is_sb3_sac_s_step_for_every_seed(make, monkeypatch) -> None:
     """The batched step against ``RegularisedSAC.train(1)`` (SB3's ``SAC.train``) of each
     member, given the batch and the noise the batched step drew, and (regularised) BC's
