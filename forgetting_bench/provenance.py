@@ -18,6 +18,8 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+from forgetting_bench import numerics
+
 PACKAGE = Path(__file__).resolve().parent
 try:
     VERSION = version("forgetting-bench")
@@ -97,8 +99,10 @@ def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
 @functools.cache
 def system_info() -> dict[str, Any]:
     """Python, platform, the CPU (model and cores: timings are comparable only on the same),
-    versions of the packages that shape the numbers, the git commit and the fingerprint of the
-    package's code (:func:`~forgetting_bench.provenance.code_fingerprint`).
+    versions of the packages that shape the numbers, the numeric code paths in force
+    (:func:`~forgetting_bench.numerics.in_force`: the pinned variables and what torch, oneMKL
+    and numpy took), the git commit and the fingerprint of the package's code
+    (:func:`~forgetting_bench.provenance.code_fingerprint`).
 
     Taken once per process, at its first cell: a worker keeps the code it imported, so later
     edits of the source tree must not be credited to its later cells. (Do not mutate.)"""
@@ -114,6 +118,7 @@ def system_info() -> dict[str, Any]:
         "cpu": cpu_model(),
         "cpus": os.cpu_count(),
         "packages": versions,
+        "numerics": numerics.in_force(),
         "git_commit": git_commit(PACKAGE),
         "code": code_fingerprint(),
     }

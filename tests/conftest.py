@@ -3,6 +3,11 @@ tests share."""
 
 from __future__ import annotations
 
+# First, before numpy and torch load: the tests run on the numeric code paths that the workers
+# run on (forgetting_bench.numerics).
+import forgetting_bench  # noqa: F401
+
+# isort: split
 from collections.abc import Callable
 from pathlib import Path
 

@@ -257,7 +257,9 @@ PR_SET_PDEATHSIG = 1
 
 
 class LocalBackend:
-    """Spawned worker processes on this machine."""
+    """Spawned worker processes on this machine. They inherit this process's environment, in
+    which importing the package pinned the numeric code paths (:mod:`forgetting_bench.numerics`)
+    before their numpy and torch load."""
 
     def __init__(self, workers: int, threads: int) -> None:
         self.threads = threads

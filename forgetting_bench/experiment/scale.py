@@ -14,16 +14,24 @@ and the workers need this package installed in the same environment.
   local executor, which runs each job as a process here — for trying a set-up without a
   cluster). submitit's files and each job's log go to ``RESULTS/.submitit/``.
 
+The workers start with the driver's numeric code paths
+(:func:`forgetting_bench.numerics.environment`: the pinned ones and any a user set), whatever
+the environment of the node they run on: Ray's given in the task's ``runtime_env`` (so that
+Ray starts workers of their own with them), a Slurm job's exported by its batch script. (The
+package's own pinning in a worker would give the defaults, not a user's values.)
+
 Install with ``pip install 'forgetting-bench[scale]'``.
 """
 
 from __future__ import annotations
 
+import shlex
 import shutil
 import time
 from pathlib import Path
 from typing import Any
 
+from forgetting_bench import numerics
 from forgetting_bench.errors import ConfigError
 from forgetting_bench.experiment.executor import Job, execute_cell_job
 
@@ -50,7 +58,10 @@ class RayBackend:
             ray.init(num_cpus=workers * threads, include_dashboard=False, log_to_driver=False)
         elif not ray.is_initialized():
             ray.init(address=address, log_to_driver=False)
-        self.task = ray.remote(num_cpus=threads, max_retries=0)(execute_cell_job)
+        pinned = {"env_vars": numerics.environment()}
+        self.task = ray.remote(num_cpus=threads, max_retries=0, runtime_env=pinned)(
+            execute_cell_job
+        )
         self.submitted: list[Any] = []
 
     def submit(self, job: Job, results: Path, command: list[str]) -> Any:
@@ -97,9 +108,10 @@ class SlurmBackend:
                 "submitit's local executor"
             )
         self.executor = submitit.AutoExecutor(folder=folder, cluster=cluster)
+        exports = [f"export {k}={shlex.quote(v)}" for k, v in numerics.environment().items()]
         params: dict[str, Any] = dict(
             name="forgetting-bench", timeout_min=time_min, cpus_per_task=threads, nodes=1,
-            tasks_per_node=1,
+            tasks_per_node=1, **{f"{cluster}_setup": exports},
         )  # fmt: skip
         if partition is not None:
             params["slurm_partition"] = partition

@@ -72,7 +72,7 @@ from typing import Any, Literal
 import numpy as np
 from stable_baselines3.common.policies import ActorCriticPolicy
 
-from forgetting_bench import registry
+from forgetting_bench import numerics, registry
 from forgetting_bench.agents.families import SACFamily
 from forgetting_bench.agents.networks import CWSACPolicy
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
@@ -221,7 +221,8 @@ class PretrainConfig:
 
     def key_inputs(self) -> dict[str, Any]:
         """What the cache key hashes: every field, the sequence as loaded now, the agent family's
-        hyperparameters, the fingerprint of :data:`CODE` and the versions of :data:`PACKAGES`."""
+        hyperparameters, the fingerprint of :data:`CODE`, the versions of :data:`PACKAGES` and
+        the numeric code paths in force (:func:`~forgetting_bench.numerics.in_force`)."""
         sequence = load_sequence(self.sequence)
         play = {"play": self.play_config().key_inputs()} if self.from_play else {}
         return {
@@ -236,6 +237,8 @@ class PretrainConfig:
             "agent": {"hyperparameters": dict(registry.families[self.agent].hyperparameters)},
             "code": {"modules": list(CODE), "fingerprint": code_fingerprint(*CODE)},
             "packages": package_versions(*PACKAGES),
+            # The kernels it was built with: another CPU's (unpinned) would give other bits.
+            "numerics": numerics.in_force(),
         }
 
     @property
