@@ -29,15 +29,22 @@ def auc(steps: ArrayLike, success: ArrayLike) -> np.ndarray:
     return np.trapezoid(y, x, axis=-1) / (x[-1] - x[0])
 
 
-def forward_transfer(auc_method: ArrayLike, auc_baseline: ArrayLike) -> np.ndarray:
+def forward_transfer(
+    auc_method: ArrayLike, auc_baseline: ArrayLike, *, zero_is_undefined: bool = False
+) -> np.ndarray:
     """``(AUC − AUC_b) / (1 − AUC_b)``: 0 when no better than the baseline (from scratch), 1 for
-    perfect success throughout; negative when worse. NaN where the baseline is already 1.
+    perfect success throughout; negative when worse. NaN where the baseline is already 1, and
+    with ``zero_is_undefined`` where both AUCs are 0 (neither learned anything: a 0 there would
+    claim "no better than scratch" of a comparison that did not happen).
 
     >>> float(forward_transfer(0.75, 0.5))
     0.5
     >>> float(forward_transfer(0.25, 0.5))
     -0.5
+    >>> forward_transfer([0.0, 0.5], 0.0, zero_is_undefined=True).tolist()
+    [nan, 0.5]
     """
     a, b = np.asarray(auc_method, dtype=float), np.asarray(auc_baseline, dtype=float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(b < 1, (a - b) / (1 - b), np.nan)
+        transfer = np.where(b < 1, (a - b) / (1 - b), np.nan)
+    return np.where((a == 0) & (b == 0), np.nan, transfer) if zero_is_undefined else transfer
