@@ -25,6 +25,7 @@ import dataclasses
 import json
 import re
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,7 +34,15 @@ import pandas as pd
 
 from forgetting_bench import registry
 from forgetting_bench.errors import ForgettingBenchError, RunDirectoryError
-from forgetting_bench.metrics.bootstrap import bootstrap_ci
+from forgetting_bench.metrics.aggregates import iqm, performance_profile, probability_of_improvement
+from forgetting_bench.metrics.bootstrap import (
+    Interval,
+    bootstrap_ci,
+    bootstrap_statistic,
+    transfer_difference_interval,
+    transfer_interval,
+)
+from forgetting_bench.metrics.power import minimum_detectable_difference
 from forgetting_bench.metrics.transfer import auc, forward_transfer
 from forgetting_bench.report.results import Results
 from forgetting_bench.runs.rundir import CONFIG, RunDirectory
@@ -276,58 +285,111 @@ def reference_table(settings: list[Setting]) -> pd.DataFrame:
 
 def curves(results: Results, setting: Setting, metric: str, seed: int = 0) -> pd.DataFrame:
     """Tidy ``method, step, mean, low, high`` of ``metric`` over seeds (90% bootstrap), for
-    every curve of :attr:`Setting.compared` whose runs recorded it (none: an empty frame)."""
+    every curve of :attr:`Setting.compared` whose runs recorded it (none: an empty frame). A
+    curve is of the runs that share its most common evaluation steps; :func:`curve_notes` names
+    the runs left out."""
     rows = []
     for method, run_ids in setting.compared.items():
-        tables = [t for t in map(results.metrics, run_ids) if metric in t]
-        if not tables:
+        steps, kept, _ = _aligned(results, run_ids, metric)
+        if not kept:
             continue
-        steps = tables[0]["step"].to_numpy()
-        stacked = np.stack([t[metric].to_numpy(float) for t in tables if len(t) == len(steps)])
+        stacked = np.stack([results.metrics(r)[metric].to_numpy(float) for r in kept])
         iv = bootstrap_ci(stacked, seed=seed)
         rows.append(pd.DataFrame({"method": method, "step": steps, "mean": iv.estimate,
                                   "low": iv.low, "high": iv.high}))  # fmt: skip
     return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
 
 
+def _aligned(
+    results: Results, run_ids: list[str], metric: str
+) -> tuple[np.ndarray, list[str], dict[str, str]]:
+    """The evaluation steps of a curve, the runs it averages and run id -> why it leaves out
+    the others: of the runs that recorded ``metric``, those whose steps are the most common
+    (ties: the first run's, in seed order) make the curve; a run of other steps, or without the
+    metric while others have it, is left out."""
+    recorded = [r for r in run_ids if metric in results.metrics(r)]
+    if not recorded:
+        return np.array([]), [], {}
+    grids = {r: tuple(results.metrics(r)["step"].to_numpy().tolist()) for r in recorded}
+    counts = Counter(grids.values())
+    common = max(counts, key=lambda g: (counts[g], -list(grids.values()).index(g)))
+    kept = [r for r in recorded if grids[r] == common]
+    dropped = {r: f"it did not record `{metric}`" for r in run_ids if r not in grids}
+    dropped |= {
+        r: f"its evaluation steps ({len(grids[r])} rows to step {grids[r][-1]:,}) differ from "
+        f"the other runs' ({len(common)} rows to step {common[-1]:,})"
+        for r in recorded
+        if grids[r] != common
+    }
+    return np.asarray(common), kept, dropped
+
+
+def curve_notes(results: Results, setting: Setting, metrics: list[str]) -> list[str]:
+    """One line per run that a curve of ``metrics`` leaves out (:func:`curves`), and why; each
+    run's AUC, over its own evaluation steps, is in the tables all the same."""
+    notes = [
+        f"`{label}`'s run `{run_id}` is left out of the curves: {why} (its AUCs, over its own "
+        "evaluation steps, are in the tables)"
+        for metric in metrics
+        for label, run_ids in setting.compared.items()
+        for run_id, why in _aligned(results, run_ids, metric)[2].items()
+    ]
+    return list(dict.fromkeys(notes))
+
+
 def success_panels(results: Results, setting: Setting) -> dict[str, pd.DataFrame]:
     """:func:`curves` of the whole sequence's success quantities (:data:`WHOLE_SEQUENCE`) and of
-    every stage's own, by panel title."""
+    every stage's own, by panel title (:func:`panel_metrics`)."""
+    return {
+        title: curves(results, setting, metric)
+        for title, metric in panel_metrics(results, setting).items()
+    }
+
+
+def panel_metrics(results: Results, setting: Setting) -> dict[str, str]:
+    """Panel title -> ``metrics.csv`` column of :func:`success_panels`: the whole sequence's
+    quantities every run recorded, then every stage's own success."""
     recorded = set.intersection(*(set(results.metrics(r)) for r in setting.runs["run_id"]))
     panels = {
-        f"whole sequence: {label}": curves(results, setting, metric)
+        f"whole sequence: {label}": metric
         for metric, label in WHOLE_SEQUENCE.items()
         if metric in recorded
     }
-    panels |= {
-        f"stage {k}: {stage}": curves(results, setting, f"stage{k}")
-        for k, stage in enumerate(setting.sequence.stages)
+    return panels | {
+        f"stage {k}: {stage}": f"stage{k}" for k, stage in enumerate(setting.sequence.stages)
     }
-    return panels
 
 
 def transfer_table(
     results: Results, settings: list[Setting], metric: str = "success", seed: int = 0
 ) -> pd.DataFrame:
     """Tidy ``setting, method, seeds, mean, low, high, reference``: forward transfer of
-    ``metric`` against the setting's reference per seed, bootstrapped over seeds. A setting
-    without a reference keeps its rows, with NaN numbers (shown as "—")."""
+    ``metric``'s mean AUC against the reference's, with a two-sample bootstrap interval (the
+    method's and the reference's seeds resampled independently, as Continual World's forward
+    transfer does, Wołczyk et al. 2021: :func:`~forgetting_bench.metrics.bootstrap.
+    transfer_interval`). NaN numbers (shown as "—") for a setting without a reference, and
+    where both AUCs are 0 (neither learned: the ratio says nothing)."""
     rows = []
     for setting in settings:
         ref = setting.reference
-        baseline = (
-            float(np.mean([_auc(results, r, metric) for r in ref.run_ids]))
-            if ref is not None
-            else np.nan
-        )
+        reference = _aucs(results, list(ref.run_ids), metric) if ref is not None else None
         for label in setting.labels:
-            values = np.array([_auc(results, r, metric) for r in setting.run_ids(label)])
+            values = _aucs(results, setting.run_ids(label), metric)
             rows.append({
                 "setting": setting.name, "method": label, "seeds": len(values),
-                **_interval(forward_transfer(values, baseline), seed),
+                **_transfer(values, reference, seed),
                 "reference": ref.setting if ref is not None else None,
             })  # fmt: skip
     return pd.DataFrame(rows)
+
+
+def _transfer(values: np.ndarray, reference: np.ndarray | None, seed: int) -> dict[str, float]:
+    """``mean, low, high`` of the forward transfer of AUCs ``values[seed]`` against
+    ``reference[seed]`` (two-sample bootstrap); NaN without a reference or a value."""
+    if reference is None or not (np.isfinite(values).all() and np.isfinite(reference).all()):
+        return dict.fromkeys(("mean", "low", "high"), np.nan)
+    iv = transfer_interval(values, reference, seed=seed)
+    return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
 
 
 def _interval(values: np.ndarray, seed: int) -> dict[str, float]:
@@ -337,6 +399,11 @@ def _interval(values: np.ndarray, seed: int) -> dict[str, float]:
         return dict.fromkeys(("mean", "low", "high"), np.nan)
     iv = bootstrap_ci(values, seed=seed)
     return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+
+
+def _aucs(results: Results, run_ids: list[str], metric: str) -> np.ndarray:
+    """``(len(run_ids),)`` each run's AUC of ``metric`` (NaN where it did not record it)."""
+    return np.array([_auc(results, r, metric) for r in run_ids], dtype=float)
 
 
 def _auc(results: Results, run_id: str, metric: str) -> float:
@@ -396,6 +463,217 @@ def forgetting_table(results: Results, settings: list[Setting], seed: int = 0) -
                         **_interval(np.asarray(values, float), seed),
                     })  # fmt: skip
     return pd.DataFrame(rows)
+
+
+BASELINE = "finetune"
+"""The method every other is compared with in the headline (FPC's fine-tuning)."""
+
+MEAN, VERSUS, MDE, IQM, POI = (
+    "mean",
+    f"mean − {BASELINE}",
+    "smallest detectable difference",
+    "IQM",
+    f"P(> {BASELINE})",
+)
+"""The headline's statistics (:func:`headline`'s ``statistic`` column)."""
+
+
+@dataclass(frozen=True)
+class Measure:
+    """A per-seed summary the headline compares the methods of a setting on."""
+
+    name: str
+    values: dict[str, np.ndarray]
+    """label -> its value per run, in :meth:`Setting.run_ids` order (NaN where missing)."""
+    auc: dict[str, np.ndarray] | None = None
+    """For forward transfer: label -> the runs' AUCs (``values`` are these against the mean of
+    ``reference_auc``, per seed)."""
+    reference_auc: np.ndarray | None = None
+    """For forward transfer: the reference's AUC per run."""
+
+
+def measures(results: Results, setting: Setting) -> list[Measure]:
+    """The headline's measures (FPC's question, Wołczyk, Cupiał et al. 2024: what forgetting
+    costs the whole task, and whether the pre-trained skill is kept): the whole sequence's
+    forward transfer (FPC's fraction of stages solved; with a reference), and each pre-trained
+    stage's retention, its mean success over fine-tuning (``summary.json``'s
+    ``stage<k>_mean``)."""
+    found = []
+    ref = setting.reference
+    if ref is not None:
+        reference = _aucs(results, list(ref.run_ids), "success")
+        aucs = {
+            label: _aucs(results, setting.run_ids(label), "success") for label in setting.labels
+        }
+        found.append(Measure(
+            f"forward transfer, {WHOLE_SEQUENCE['success']}",
+            {label: _per_seed_transfer(a, reference) for label, a in aucs.items()},
+            aucs, reference,
+        ))  # fmt: skip
+    for k, stage in enumerate(setting.sequence.stages):
+        if stage in setting.sequence.pretrained:
+            column = f"summary.stage{k}_mean"
+            values = {label: _summary(setting, label, column) for label in setting.labels}
+            found.append(Measure(f"retention of {stage}: mean success over fine-tuning", values))
+    return found
+
+
+def _per_seed_transfer(aucs: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Each run's forward transfer against the reference's mean AUC (NaN where both are 0)."""
+    return forward_transfer(aucs, np.mean(reference), zero_is_undefined=True)
+
+
+def _summary(setting: Setting, label: str, column: str) -> np.ndarray:
+    """``column`` of the runs of ``label`` in seed order (NaN where a run lacks it)."""
+    runs = setting.runs[setting.runs["label"] == label].sort_values("seed")
+    return np.asarray(runs[column] if column in runs else np.full(len(runs), np.nan), float)
+
+
+def headline(results: Results, setting: Setting, seed: int = 0) -> pd.DataFrame:
+    """Tidy ``measure, statistic, method, seeds, mean, low, high`` of every :func:`measures`
+    of ``setting``, with 90% intervals, ``statistic`` one of:
+
+    - :data:`MEAN`: the mean over seeds (forward transfer's two-sample, the others one-sample
+      bootstrap);
+    - :data:`VERSUS`: the method's mean minus fine-tuning's, two-sample bootstrap (three-sample
+      for forward transfer: the method's, fine-tuning's and the reference's seeds);
+    - :data:`MDE`: the smallest difference from fine-tuning the seeds could detect
+      (:func:`~forgetting_bench.metrics.power.minimum_detectable_difference`; no interval);
+    - :data:`IQM` and :data:`POI`: rliable's interquartile mean and probability of improvement
+      over fine-tuning (Agarwal et al. 2021), stratified-bootstrap intervals.
+
+    The comparisons with fine-tuning are for the methods other than ``scratch`` and
+    ``finetune``, and only where the setting has ``finetune`` runs; a measure with a missing
+    value (a run without it) has NaN numbers.
+    """
+    rows = []
+    for measure in measures(results, setting):
+        for label in setting.labels:
+            values = measure.values[label]
+            row = {"measure": measure.name, "method": label, "seeds": len(values)}
+            rows.append({**row, "statistic": MEAN, **_mean(measure, label, seed)})
+            rows.append({**row, "statistic": IQM, **_estimate(iqm, values, seed=seed)})
+            if label in (BASELINE, "scratch") or BASELINE not in measure.values:
+                continue
+            other = measure.values[BASELINE]
+            rows.append({**row, "statistic": VERSUS, **_versus(measure, label, seed)})
+            mde = minimum_detectable_difference(values, other)
+            finite = np.isfinite(values).all() and np.isfinite(other).all()
+            rows.append({**row, "statistic": MDE, "mean": mde if finite else np.nan,
+                         "low": np.nan, "high": np.nan})  # fmt: skip
+            poi = _estimate(probability_of_improvement, values, other, seed=seed)
+            rows.append({**row, "statistic": POI, **poi})
+    return pd.DataFrame(rows)
+
+
+def _mean(measure: Measure, label: str, seed: int) -> dict[str, float]:
+    if measure.auc is not None:
+        return _transfer(measure.auc[label], measure.reference_auc, seed)
+    return _interval(measure.values[label], seed)
+
+
+def _versus(measure: Measure, label: str, seed: int) -> dict[str, float]:
+    """The method's mean minus fine-tuning's, with its two- (or three-) sample interval."""
+    if measure.auc is not None:
+        samples = (measure.auc[label], measure.auc[BASELINE], measure.reference_auc)
+        return _estimate(transfer_difference_interval, *samples, seed=seed)
+    return _estimate(_difference, measure.values[label], measure.values[BASELINE], seed=seed)
+
+
+def _difference(a: np.ndarray, b: np.ndarray, seed: int) -> Interval:
+    """``mean(a) − mean(b)``, two-sample bootstrap (a group of one seed held as it is)."""
+
+    def difference(u: np.ndarray, v: np.ndarray, axis: int) -> np.ndarray:
+        return u.mean(axis=axis) - v.mean(axis=axis)
+
+    return bootstrap_statistic((a, b), difference, seed=seed)
+
+
+def _estimate(
+    function: Callable[..., Interval], *samples: np.ndarray, seed: int
+) -> dict[str, float]:
+    """``mean, low, high`` of the interval ``function(*samples, seed=seed)``; NaN unless every
+    value of the samples is finite (a missing value leaves a gap, not a number of the rest)."""
+    if not all(np.isfinite(s).all() for s in samples):
+        return dict.fromkeys(("mean", "low", "high"), np.nan)
+    iv = function(*samples, seed=seed)
+    return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+
+
+def seed_counts(setting: Setting) -> dict[str, int]:
+    """label -> how many runs (seeds) it has in ``setting``, and ``scratch (reference)`` ->
+    the reference's when it comes from another setting (:attr:`Setting.compared`)."""
+    return {label: len(ids) for label, ids in setting.compared.items()}
+
+
+def profiles(results: Results, setting: Setting, n_thresholds: int = 51) -> pd.DataFrame:
+    """Tidy ``measure, method, threshold, mean, low, high``: each measure's performance profile
+    per method (the fraction of its runs above each threshold, rliable's score distribution,
+    Agarwal et al. 2021), with stratified-bootstrap intervals; the thresholds span the
+    measure's values over every method. Measures with a missing value are left out."""
+    rows = []
+    for measure in measures(results, setting):
+        every = np.concatenate(list(measure.values.values()))
+        if not np.isfinite(every).all():
+            continue
+        thresholds = np.linspace(every.min(), every.max(), n_thresholds)
+        if every.min() == every.max():
+            thresholds = every.min() + np.linspace(-0.5, 0.5, n_thresholds)
+        for label, values in measure.values.items():
+            iv = performance_profile(values, thresholds)
+            rows.append(pd.DataFrame({"measure": measure.name, "method": label,
+                                      "threshold": thresholds, "mean": iv.estimate,
+                                      "low": iv.low, "high": iv.high}))  # fmt: skip
+    return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
+
+
+def per_seed_table(results: Results, settings: list[Setting]) -> pd.DataFrame:
+    """One row per run of every setting: ``setting, method`` (its label), ``seed, run_id``,
+    the ``stages`` of its sequence, and its value of every summary measure the report states,
+    so that a later run can be compared seed by seed:
+
+    - ``auc.<q>``: AUC of ``q`` over fine-tuning, for the whole sequence's quantities
+      (:data:`WHOLE_SEQUENCE`) and each stage's own success ``stage<k>``;
+    - ``reference_auc.<q>``: the mean AUC of the setting's reference (empty without one);
+    - ``forward_transfer.<q>``: ``(auc − reference_auc) / (1 − reference_auc)``, empty where
+      both are 0 or there is no reference;
+    - for each pre-trained stage k, ``retention.stage<k>`` (mean success over fine-tuning),
+      ``start.stage<k>`` (success right after pre-training) and ``max_drop.stage<k>``.
+    """
+    rows = []
+    for setting in settings:
+        ref = setting.reference
+        quantities = [*WHOLE_SEQUENCE, *(f"stage{k}" for k in range(len(setting.sequence.stages)))]
+        references = {
+            q: float(np.mean(_aucs(results, list(ref.run_ids), q))) if ref is not None else np.nan
+            for q in quantities
+        }
+        for _, run in setting.runs.sort_values(
+            ["label", "seed"], key=_label_order(setting)
+        ).iterrows():
+            row = {"setting": setting.name, "method": run["label"], "seed": run["seed"],
+                   "run_id": run["run_id"], "stages": ", ".join(setting.sequence.stages),
+                   "reference": ref.setting if ref is not None else ""}  # fmt: skip
+            for q in quantities:
+                value = _auc(results, run["run_id"], q)
+                row[f"auc.{q}"] = value
+                row[f"reference_auc.{q}"] = references[q]
+                row[f"forward_transfer.{q}"] = float(
+                    forward_transfer(value, references[q], zero_is_undefined=True)
+                )
+            for k, stage in enumerate(setting.sequence.stages):
+                if stage in setting.sequence.pretrained:
+                    for key, name in (("mean", "retention"), ("reference", "start"),
+                                      ("max_drop", "max_drop")):  # fmt: skip
+                        row[f"{name}.stage{k}"] = run.get(f"summary.stage{k}_{key}", np.nan)
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _label_order(setting: Setting):
+    """A ``sort_values`` key putting the labels in the setting's order, seeds by number."""
+    order = {label: i for i, label in enumerate(setting.labels)}
+    return lambda column: column.map(order) if column.name == "label" else column
 
 
 def cka_curves(results: Results, setting: Setting) -> pd.DataFrame:
