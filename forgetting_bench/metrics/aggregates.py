@@ -3,16 +3,19 @@ interquartile mean, probability of improvement and performance profiles, each wi
 stratified-bootstrap interval.
 
 Scores are ``scores[seed, task]`` (a 1-D array is one task); the stratified bootstrap resamples
-the seeds of each task on their own, as rliable's ``StratifiedBootstrap`` does. The point
-estimates are rliable's own functions (``rliable.metrics``). The intervals are drawn with
+the seeds of each task on their own, as rliable's ``StratifiedBootstrap`` does. The IQM and the
+probability of improvement are rliable's own functions (``rliable.metrics``); the performance
+profile, which rliable computes in ``rliable.library``, is its score distribution (the fraction
+of runs above τ) written out here. The intervals are drawn with
 :func:`~forgetting_bench.metrics.bootstrap.bootstrap_statistic` (``scipy.stats.bootstrap``, one
 sample per task and algorithm) rather than ``rliable.library.get_interval_estimates``, for two
 reasons measured here with rliable 1.2.0: it cannot be imported next to pandas 3 (rliable pins
 ``arch < 8``, and arch 7's import calls a pandas decorator pandas 3 changed), and its resampling
 draws from NumPy's global generator whatever ``random_state`` it is given (``np.random.choice``
 in ``update_indices``), so an explicit seed is not honoured. The resampled statistics are the
-same quantities vectorised (rliable's take one resample per call: about 0.5 ms each, 2 s for one
-4,000-resample interval); the tests hold them equal to rliable's.
+same quantities vectorised (rliable's take one resample per call: its probability of
+improvement about 0.5 ms a resample, 2 s for one 4,000-resample interval); the tests hold the
+intervals equal to those of rliable's functions on the same draws.
 """
 
 from __future__ import annotations

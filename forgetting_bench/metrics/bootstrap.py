@@ -63,7 +63,7 @@ def bootstrap_difference(
     x, y = _seeds(a), _seeds(b)
     if min(len(x), len(y)) < 2:
         raise ValueError(f"need at least two seeds in each group, got {len(x)} and {len(y)}")
-    return bootstrap_statistic((x, y), _difference, confidence, n_resamples, seed)
+    return bootstrap_statistic((x, y), difference_of_means, confidence, n_resamples, seed)
 
 
 def transfer_interval(
@@ -206,7 +206,10 @@ def _mean(x: np.ndarray, axis: int) -> np.ndarray:
     return x.mean(axis=axis)
 
 
-def _difference(u: np.ndarray, v: np.ndarray, axis: int) -> np.ndarray:
+def difference_of_means(u: np.ndarray, v: np.ndarray, axis: int = 0) -> np.ndarray:
+    """``mean(u) − mean(v)`` along ``axis``: :func:`bootstrap_statistic`'s statistic of a
+    two-sample difference (:func:`bootstrap_difference` refuses groups of one seed; this does
+    not)."""
     return u.mean(axis=axis) - v.mean(axis=axis)
 
 

@@ -39,6 +39,7 @@ from forgetting_bench.metrics.bootstrap import (
     Interval,
     bootstrap_ci,
     bootstrap_statistic,
+    difference_of_means,
     transfer_difference_interval,
     transfer_interval,
 )
@@ -582,11 +583,7 @@ def _versus(measure: Measure, label: str, seed: int) -> dict[str, float]:
 
 def _difference(a: np.ndarray, b: np.ndarray, seed: int) -> Interval:
     """``mean(a) − mean(b)``, two-sample bootstrap (a group of one seed held as it is)."""
-
-    def difference(u: np.ndarray, v: np.ndarray, axis: int) -> np.ndarray:
-        return u.mean(axis=axis) - v.mean(axis=axis)
-
-    return bootstrap_statistic((a, b), difference, seed=seed)
+    return bootstrap_statistic((a, b), difference_of_means, seed=seed)
 
 
 def _estimate(
