@@ -49,8 +49,8 @@ which import numpy before the task arrives, are started with them (``runtime_env
 A variable the user has set keeps the user's value; :func:`in_force` records what each process
 had and what the libraries took, in every cell's ``run.json`` and in the pre-training's cache
 key. Not pinned: glibc's ``libm`` (every CPU with AVX2 also has FMA, so its ``ifunc`` choice is
-the same on all of them), MuJoCo (compiled code, no dispatch these reach). The cost:
-``python benchmarks/pinned_numerics.py``.
+the same on all of them), MuJoCo (its own compiled code, which none of these reach; not
+checked across CPUs here). The cost: ``python benchmarks/pinned_numerics.py``.
 """
 
 from __future__ import annotations

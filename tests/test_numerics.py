@@ -21,8 +21,8 @@ from forgetting_bench.experiment.matrix import load_matrix
 from forgetting_bench.runs.rundir import RunDirectory
 
 # What the vectorised kernels decide: torch's randn fill, exp and log_softmax (AVX-512 and AVX2
-# differ in the last), a float32 matrix product; numpy's float64 exp (AVX-512's SVML against
-# AVX2's) and an OpenBLAS product over more than one thread (its split, when the CPU has cores).
+# differ in the last), a float32 matrix product (oneMKL's branch); numpy's float64 exp (AVX-512's
+# SVML against AVX2's) and an OpenBLAS product (its kernels and its split over threads).
 PROBE = """
 import hashlib, json
 import numpy as np, torch
@@ -80,11 +80,10 @@ def test_paths_that_differ_on_this_cpu_give_the_same_bits_pinned() -> None:
     assert worker["capability"] == "AVX2" and "X86_V4" not in worker["numpy_targets"]
     # Two of this CPU's paths give other bits: ATen's default kernels and its AVX2 ones...
     assert user["capability"] == "DEFAULT" and user["torch"] != worker["torch"]
-    # ... and, where it has AVX-512 (or more than one core for OpenBLAS), its own choice and
-    # the AVX2 one that a CPU without AVX-512 takes.
+    # ... and, where it has AVX-512, its own choice and the AVX2 one that a CPU without takes.
     if own["capability"] == "AVX512":
         assert own["torch"] != worker["torch"]
-    if "X86_V4" in own["numpy_targets"] or (os.cpu_count() or 1) > 1:
+    if "X86_V4" in own["numpy_targets"]:
         assert own["numpy"] != worker["numpy"]
     # Pinned by the package's start-up, the same bits as a worker given the pinned environment,
     # whatever this CPU would have taken.
