@@ -37,6 +37,8 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
         alone: a stage whose policy is already narrow (π_pre's) keeps its own α while a new
         stage's starts from ``ent_coef``'s initial value. Needs ``ent_coef="auto"`` and a policy
         whose actor has ``one_hot_start`` and ``n_heads`` (:class:`~.networks.CWSACPolicy`).
+        Each stage's α is tuned towards the entropy of :attr:`stage_target_entropy` (SB3's
+        ``target_entropy`` for a stage it leaves at None).
     :param kwargs: everything else is SB3's ``SAC`` (same names, units and defaults).
 
     Logged per gradient step, averaged over a ``train`` call: SB3's ``train/*`` keys, and
@@ -47,6 +49,10 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
 
     def __init__(self, *args: Any, ent_coef_per_stage: bool = False, **kwargs: Any) -> None:
         self.ent_coef_per_stage = ent_coef_per_stage
+        self.stage_target_entropy: list[float | None] | None = None
+        """With ``ent_coef_per_stage``, each stage's own target entropy (nats), None for SB3's
+        ``target_entropy``; saved with the agent (pre-training sets a pre-trained stage's to
+        π_pre's entropy, :mod:`forgetting_bench.testbeds.robotic.pretrained`)."""
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
@@ -71,6 +77,16 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
         actor = self.policy.actor
         one_hot = observations[:, actor.one_hot_start : actor.one_hot_start + actor.n_heads]
         return (one_hot.to(self.log_ent_coef.dtype) @ self.log_ent_coef).reshape(-1, 1)
+
+    def _target_entropy(self, observations: th.Tensor) -> th.Tensor | float:
+        """The target entropy of every state: its stage's, or SB3's one float."""
+        assert isinstance(self.target_entropy, float)
+        if not self.ent_coef_per_stage or self.stage_target_entropy is None:
+            return self.target_entropy
+        actor = self.policy.actor
+        targets = [self.target_entropy if t is None else t for t in self.stage_target_entropy]
+        one_hot = observations[:, actor.one_hot_start : actor.one_hot_start + actor.n_heads]
+        return (one_hot.float() @ th.tensor(targets, device=self.device)).reshape(-1, 1)
 
     def ent_coefs(self, observations: th.Tensor) -> th.Tensor:
         """``(n,)`` the α that the next update would use at each of ``observations``."""
@@ -133,9 +149,9 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
                 # see https://github.com/rail-berkeley/softlearning/issues/60
                 log_ent_coef = self._log_ent_coef(replay_data.observations)  # [fb] per stage
                 ent_coef = th.exp(log_ent_coef.detach())  # [fb] log_ent_coef (per stage)
-                assert isinstance(self.target_entropy, float)
+                target_entropy = self._target_entropy(replay_data.observations)  # [fb] per stage
                 ent_coef_loss = -(
-                    log_ent_coef * (log_prob + self.target_entropy).detach()  # [fb] per stage
+                    log_ent_coef * (log_prob + target_entropy).detach()  # [fb] per stage
                 ).mean()
                 ent_coef_losses.append(ent_coef_loss.item())
             else:

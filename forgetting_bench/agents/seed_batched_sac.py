@@ -106,6 +106,12 @@ class SeedBatchedSAC:
             [m.critic.optimizer for m in members], first.critic, self.critic
         )
         self.target_entropy = float(first.target_entropy)
+        targets = getattr(first, "stage_target_entropy", None)
+        if any(getattr(m, "stage_target_entropy", None) != targets for m in members):
+            raise ValueError("seeds of one batch must share their stages' target entropies")
+        self.stage_targets = None if targets is None else torch.tensor(
+            [self.target_entropy if t is None else t for t in targets], device=self.device
+        )  # fmt: skip
         self.learns_alpha = first.ent_coef_optimizer is not None
         self.per_stage = getattr(first, "ent_coef_per_stage", False)
         if any(getattr(m, "ent_coef_per_stage", False) != self.per_stage for m in members):
@@ -195,7 +201,7 @@ class SeedBatchedSAC:
             alpha = log_alpha.detach().exp()
             if self.per_stage:  # the next states' α, before this step moves it (as SB3's)
                 next_alpha = self._log_alpha(next_obs).detach().exp()
-            alpha_loss = -(log_alpha * (log_prob + self.target_entropy).detach())
+            alpha_loss = -(log_alpha * (log_prob + self._target_entropy(obs)).detach())
             self.alpha_optimizer.zero_grad(set_to_none=False)
             alpha_loss.mean(dim=(1, 2)).sum().backward()
             self.alpha_optimizer.step()
@@ -285,6 +291,12 @@ class SeedBatchedSAC:
         if not self.per_stage:
             return self.log_alpha.unsqueeze(1)
         return (obs[..., self.one_hot] * self.log_alpha.unsqueeze(1)).sum(-1, keepdim=True)
+
+    def _target_entropy(self, obs: Tensor) -> Tensor | float:
+        """The target entropy of every seed's states, ``(S, B, 1)`` (its stage's) or a float."""
+        if not self.per_stage or self.stage_targets is None:
+            return self.target_entropy
+        return (obs[..., self.one_hot] * self.stage_targets).sum(-1, keepdim=True)
 
     def _entropy_replaced(self) -> bool:
         return self.members[0]._entropy_replaced()

@@ -123,6 +123,31 @@ def test_one_alpha_per_stage_learns_from_its_own_stage_s_states_alone() -> None:
         member(0, ent_coef_per_stage=True, ent_coef=0.1)
 
 
+@pytest.mark.parametrize("target, sign", [(100.0, -1), (-100.0, 1)])
+def test_a_stage_s_alpha_is_tuned_towards_its_own_target_entropy(target, sign) -> None:
+    """A target far above the policy's entropy raises that stage's α (its log's gradient is
+    negative), one far below lowers it; the other stage keeps SB3's target."""
+    agent = per_stage(0)
+    agent.stage_target_entropy = [None, target]
+    agent.learn(150)
+    samples = agent.replay_buffer.sample(64)
+    stage1 = samples.observations[:, 3] == 1
+    agent.replay_buffer.sample = lambda *_, **__: ReplayBufferSamples(
+        *(f if f is None else f[stage1] for f in samples)
+    )
+    agent.train(gradient_steps=1, batch_size=32)
+    assert torch.sign(agent.log_ent_coef.grad[1]) == sign and agent.log_ent_coef.grad[0] == 0
+    loaded = RegularisedSAC.load(_saved(agent), env=Reach(), device="cpu")
+    assert loaded.stage_target_entropy == [None, target]
+
+
+def per_stage_targets(seed: int) -> RegularisedSAC:
+    """A member with one α per stage, stage 1's tuned towards a target of its own."""
+    agent = per_stage(seed)
+    agent.stage_target_entropy = [None, -0.5]
+    return agent
+
+
 def _saved(agent: RegularisedSAC):
     import io
 
@@ -133,7 +158,9 @@ def _saved(agent: RegularisedSAC):
 
 
 @pytest.mark.parametrize(
-    "make", [member, retaining, per_stage], ids=["plain", "regularised", "per-stage alpha"]
+    "make",
+    [member, retaining, per_stage, per_stage_targets],
+    ids=["plain", "regularised", "per-stage alpha", "per-stage targets"],
 )
 def test_one_batched_gradient_step_is_sb3_sac_s_step_for_every_seed(make, monkeypatch) -> None:
     """The batched step against ``RegularisedSAC.train(1)`` (SB3's ``SAC.train``) of each
