@@ -10,8 +10,9 @@ pre-training) cannot be rebuilt on the next. PyTorch promises no reproducibility
 environment variable each, read when the library loads or at its first call, which fixes or caps
 the choice. So the variables must be in a process's environment before it imports torch or numpy:
 importing :mod:`forgetting_bench` sets them (:func:`pin`, its first statement), before it imports
-numpy; the processes it starts (local workers, submitit jobs) inherit them, and Ray's workers,
-which import numpy before the task arrives, are started with them (``runtime_env``).
+numpy; the processes it starts (local workers) inherit them, and Ray's workers and Slurm's jobs,
+whose nodes may have environments of their own, are given the driver's (:func:`environment`: in
+the task's ``runtime_env``, exported by the job's batch script).
 
 ``ATEN_CPU_CAPABILITY=avx2``
     ATen's kernel family (``default``, ``avx2``, ``avx512``; read at torch's first operator,
