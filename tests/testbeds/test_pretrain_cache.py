@@ -20,7 +20,7 @@ from forgetting_bench.testbeds.robotic.sequences import load_sequence
 
 BC = PretrainConfig(
     sequence="drawer-pick", method="bc", width=16, depth=1, expert_episodes=2, bc_epochs=2,
-    eval_episodes=1, retained_episodes=1,
+    eval_episodes=1, retained_episodes=1, retained_transitions=1,
 )  # fmt: skip
 
 

@@ -18,6 +18,7 @@ from forgetting_bench.testbeds.stitched import StitchedEnv
 TINY = PretrainConfig(
     sequence="drawer-pick", method="bc+sac", width=16, depth=1, expert_episodes=2, bc_epochs=2,
     sac_steps=1_100, target_success=1.0, eval_every=1_100, eval_episodes=1, retained_episodes=1,
+    retained_transitions=1,
 )  # fmt: skip
 
 
@@ -173,3 +174,36 @@ def test_config_seeds_share_no_episode_and_a_seed_gives_the_same_artefact(
             getattr(again.transitions(), name), getattr(first.transitions(), name)
         )
     assert again.summary["bc_final_loss"] == first.summary["bc_final_loss"]
+
+
+def test_retained_episodes_are_played_until_the_memories_are_full(tmp_path: Path) -> None:
+    """BC's and EM's memories (FPC: 10,000) are filled: whole episodes are played until
+    ``retained_transitions`` are kept, not a fixed number of episodes."""
+    config = PretrainConfig(**{**TINY.__dict__, "method": "bc", "retained_transitions": 450})
+    data = pretrain(config, tmp_path).transitions()
+    assert len(data) >= 450
+    assert data.terminals[-1]  # whole episodes
+    assert len(data) - 450 < 200 + 1  # no more than one episode (T = 200 steps) beyond it
+    with pytest.raises(ConfigError, match="invalid retained_transitions=0"):
+        PretrainConfig(**{**config.__dict__, "retained_transitions": 0})
+
+
+def test_bc_then_critic_then_sac_hands_on_an_agent_sac_has_trained(tmp_path: Path) -> None:
+    """``bc+critic+sac``: the SAC phase runs its steps (no random warm-up), records α and the
+    log-std of the pre-trained stage at each evaluation, and leaves no regulariser behind; with
+    one α per stage, the pre-trained stage's α has moved and the other stage's has not."""
+    config = PretrainConfig(**{**TINY.__dict__, "method": "bc+critic+sac", "critic_episodes": 1,
+                               "critic_epochs": 1, "sac_steps": 200, "eval_every": 100,
+                               "ent_coef_per_stage": True})  # fmt: skip
+    artefact = pretrain(config, tmp_path)
+    summary = artefact.summary
+    assert summary["sac_steps"] == 200 and set(summary["seconds"]) == {"bc", "critic", "sac"}
+    assert [row["steps"] for row in summary["sac_phase"]] == [100, 200]
+    assert set(summary["sac_phase"][0]) == {"steps", "success", "alpha_stage1", "log_std_stage1"}
+    model = artefact.load(make_robotic_sequence("drawer-pick"))
+    assert model.regularisers == [] and model.ent_coef_per_stage
+    alpha = model.log_ent_coef.detach().exp()
+    assert alpha[0] == 1.0 and alpha[1] != 1.0  # drawer-open unseen; pick-place learnt
+    assert alpha[1] == pytest.approx(summary["sac_phase"][-1]["alpha_stage1"])
+    with pytest.raises(ConfigError, match="invalid sac_bc_coef=inf"):
+        PretrainConfig(**{**config.__dict__, "sac_bc_coef": float("inf")})

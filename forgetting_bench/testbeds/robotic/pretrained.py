@@ -11,8 +11,18 @@ the same pre-training reuses one model. Methods (SPEC §1.3, issue 4):
 - ``bc+sac``: BC, then SAC from it (which also trains the critic);
 - ``bc+critic``: BC, then the critic trained to the BC policy (:func:`~.pretraining.fit_critic`:
   Monte-Carlo policy evaluation, regressed onto the soft returns of ``critic_episodes`` of its
-  episodes for ``critic_epochs`` passes): a pre-trained actor *and* a critic that knows its
-  values on the pre-trained stages, as FPC's SAC pre-training gives, in a minute;
+  episodes for ``critic_epochs`` passes): a pre-trained actor and a critic that knows its
+  values on the pre-trained stages — but only at the BC policy's own, nearly deterministic,
+  actions, with the actor far from where SAC's own updates would leave it (its entropy far
+  below SAC's target, its action gradient ∂Q/∂a large and pointing away from the expert's
+  action: ``docs/results/push-wall-diagnosis``);
+- ``bc+critic+sac``: ``bc+critic``, then ``sac_steps`` steps of SAC on the pre-trained stages
+  (the replay buffer started with the critic fit's episodes, no random-action warm-up), its
+  actor held near the BC policy by BC (KL to the BC policy on the expert's states, coefficient
+  ``sac_bc_coef``, decayed linearly to 0 over the phase's first half, so that the agent handed
+  to fine-tuning is one that SAC's own updates keep): what FPC's SAC-trained π_pre has — a
+  critic fitted by SAC to the actions SAC takes, α and the policy's entropy where SAC's
+  automatic tuning puts them — from a BC start (our protocol; FPC pre-trains by SAC alone);
 - ``play``, ``play+critic``: BC of the actions of task-agnostic play data (PTGM's dataset,
   :mod:`.play`: ``expert_episodes`` episodes of the whole sequence, seeded ``seed``, from the
   same cache), then for ``play+critic`` the critic fitted as for ``bc+critic``: the
@@ -65,20 +75,25 @@ from __future__ import annotations
 import functools
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import torch
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from forgetting_bench import numerics, registry
 from forgetting_bench.agents.families import SACFamily
 from forgetting_bench.agents.networks import CWSACPolicy
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
+from forgetting_bench.agents.sac import RegularisedSAC
 from forgetting_bench.config import require
 from forgetting_bench.errors import CheckpointError
 from forgetting_bench.provenance import code_fingerprint, package_versions
+from forgetting_bench.regularisers.base import PretrainData
+from forgetting_bench.regularisers.bc import BehaviouralCloning
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_json, cached_build, content_key, damage
 from forgetting_bench.testbeds.robotic.env import make_robotic_sequence
@@ -131,13 +146,15 @@ SEED_PURPOSES = {
     "fitted on (bc+critic)",
     "pretrain/critic-batches": "the order of the critic fit's minibatches (bc+critic)",
     "pretrain/idm": "the inverse dynamics model's split, initialisation and batches (vpt)",
+    "pretrain/sac-bc": "the BC regulariser's stored states and batches in the SAC phase "
+    "(bc+critic+sac)",
 }
 """The :func:`~forgetting_bench.seeding.derive_seed` purposes of a pre-training (stable names:
 renaming one changes the numbers)."""
 
 METHODS = (
-    "bc", "sac", "bc+sac", "bc+critic", "play", "play+critic", "vpt", "vpt+critic", "vpt-true",
-    "vpt-labelled",
+    "bc", "sac", "bc+sac", "bc+critic", "bc+critic+sac", "play", "play+critic", "vpt",
+    "vpt+critic", "vpt-true", "vpt-labelled",
 )  # fmt: skip
 """The pre-training methods (:attr:`PretrainConfig.method`)."""
 
@@ -154,11 +171,12 @@ class PretrainConfig:
     agent: str = "sac"
     """The agent family: ``sac`` (the CW network) or ``ppo`` (SB3's MLP actor-critic)."""
     method: Literal[
-        "bc", "sac", "bc+sac", "bc+critic", "play", "play+critic", "vpt", "vpt+critic",
-        "vpt-true", "vpt-labelled",
+        "bc", "sac", "bc+sac", "bc+critic", "bc+critic+sac", "play", "play+critic", "vpt",
+        "vpt+critic", "vpt-true", "vpt-labelled",
     ] = "bc"  # fmt: skip
-    """BC from the scripted experts, SAC, BC then SAC, BC then the critic fitted to it, BC from
-    play data (then the critic fitted), or VPT's foundation and its two comparisons."""
+    """BC from the scripted experts, SAC, BC then SAC, BC then the critic fitted to it (then
+    SAC), BC from play data (then the critic fitted), or VPT's foundation and its two
+    comparisons."""
     width: int = 256
     """Width of the CW trunk."""
     depth: int = 4
@@ -170,7 +188,19 @@ class PretrainConfig:
     bc_epochs: int = 100
     """Passes of BC over its data."""
     sac_steps: int = 200_000
-    """The most SAC environment steps (``sac`` and ``bc+sac``)."""
+    """The most SAC environment steps (``sac`` and ``bc+sac``); the SAC phase's steps
+    (``bc+critic+sac``)."""
+    sac_bc_coef: float = 1.0
+    """``bc+critic+sac``: the BC coefficient at the SAC phase's start (FPC Table 1's BC
+    coefficient), decayed linearly to 0 by its middle (ours)."""
+    target_entropy: Literal["sac", "prior"] = "sac"
+    """SAC with ``ent_coef_per_stage``: the entropy each pre-trained stage's α is tuned towards —
+    SB3's −|A| (``sac``), or π_pre's own entropy on that stage's BC states, measured after BC
+    (``prior``: an α consistent with π_pre, which SAC's −|A| is far above; ours). Saved with
+    the agent, so fine-tuning tunes the same stage towards the same target."""
+    ent_coef_per_stage: bool = False
+    """SAC: one entropy coefficient per stage (``ent_coef_per_stage`` of
+    :class:`~forgetting_bench.agents.sac.RegularisedSAC`, Continual World's per-task α)."""
     critic_episodes: int = 100
     """Episodes of the BC policy the critic is fitted on (``bc+critic``)."""
     critic_epochs: int = 20
@@ -186,7 +216,11 @@ class PretrainConfig:
     idm_window: int = 2
     """VPT: w, the inverse dynamics model sees s_{t−w} .. s_{t+w}."""
     retained_episodes: int = 50
-    """Episodes of the pre-trained policy whose transitions are kept for BC, EWC and EM."""
+    """The fewest episodes of the pre-trained policy whose transitions are kept for BC, EWC and
+    EM (more are played until :attr:`retained_transitions` are kept)."""
+    retained_transitions: int = 10_000
+    """The fewest transitions kept: whole episodes are played until there are this many, so
+    that BC's and EM's memories of FPC's size (10,000, FPC Table 1) are full."""
     seed: int = 0
     """The seed every seed of the pre-training is derived from (see :data:`SEED_PURPOSES`)."""
 
@@ -204,7 +238,7 @@ class PretrainConfig:
         )
         counts = ("width", "depth", "expert_episodes", "bc_epochs", "eval_every", "eval_episodes",
                   "critic_episodes", "critic_epochs")  # fmt: skip
-        for name in (*counts, "retained_episodes"):
+        for name in (*counts, "retained_episodes", "retained_transitions"):
             require(
                 getattr(self, name) >= 1, f"invalid {name}={getattr(self, name)!r}; valid: >= 1"
             )
@@ -216,6 +250,15 @@ class PretrainConfig:
             f"expert_episodes - 1 = {self.expert_episodes - 1}",
         )
         require(self.idm_window >= 0, f"invalid idm_window={self.idm_window!r}; valid: >= 0")
+        require(
+            self.target_entropy == "sac" or self.ent_coef_per_stage,
+            f"invalid target_entropy={self.target_entropy!r} without ent_coef_per_stage; "
+            "valid: 'sac' (a target per stage needs an α per stage)",
+        )
+        require(
+            0 <= self.sac_bc_coef < float("inf"),
+            f"invalid sac_bc_coef={self.sac_bc_coef!r}; valid: a finite number >= 0",
+        )
         require(self.expert_noise >= 0, f"invalid expert_noise={self.expert_noise!r}; valid: >= 0")
         require(0 < self.target_success <= 1, f"invalid target_success={self.target_success!r}")
 
@@ -293,7 +336,9 @@ def _new_agent(config: PretrainConfig, env: StitchedEnv) -> RegularisedAlgorithm
     if isinstance(family, SACFamily):
         cw = dict(one_hot_start=env.one_hot_slice.start, n_heads=env.one_hot_size,
                   width=config.width, depth=config.depth)  # fmt: skip
-        return family.new(CWSACPolicy, env, seed, policy_kwargs=cw)
+        return family.new(
+            CWSACPolicy, env, seed, policy_kwargs=cw, ent_coef_per_stage=config.ent_coef_per_stage
+        )
     layers = [config.width] * config.depth
     return family.new(
         "MlpPolicy", env, seed, policy_kwargs=dict(net_arch=dict(pi=layers, vf=layers))
@@ -360,8 +405,11 @@ def _train(
             _policy(model), observations, targets, config.bc_epochs,
             seed=config.seeds("pretrain/bc-batches", 1)[0],
         )[-1]  # fmt: skip
+        if config.target_entropy == "prior":
+            model.stage_target_entropy = _entropies(model, observations)
+            summary["stage_target_entropy"] = model.stage_target_entropy
         phase("bc")
-    if config.method.endswith("+critic"):
+    if "+critic" in config.method:
         seeds = config.seeds("pretrain/critic-episodes", config.critic_episodes)
         own = collect_transitions(env, functools.partial(_sample, model), seeds)
         losses = fit_critic(
@@ -380,7 +428,12 @@ def _train(
         return stage_success(_policy(model), eval_env, seeds)
 
     success = evaluate()
-    if "sac" in config.method:
+    if config.method == "bc+critic+sac":
+        summary["sac_phase"] = _sac_phase(config, model, own, observations, targets, evaluate)
+        summary["sac_steps"] = config.sac_steps
+        success = summary["sac_phase"][-1]["success"]
+        phase("sac")
+    elif "sac" in config.method:
         while min(success) < config.target_success and summary["sac_steps"] < config.sac_steps:
             steps = min(config.eval_every, config.sac_steps - summary["sac_steps"])
             model.learn(steps, reset_num_timesteps=False)
@@ -389,6 +442,88 @@ def _train(
         phase("sac")
     summary["stage_success"] = dict(zip(env.stage_names, success, strict=True))
     return model, summary
+
+
+def _sac_phase(
+    config: PretrainConfig,
+    model: RegularisedSAC,
+    own: Transitions,
+    observations: np.ndarray,
+    targets: np.ndarray,
+    evaluate: Callable[[], list[float]],
+) -> list[dict]:
+    """``bc+critic+sac``'s SAC phase on the pre-trained stages (in place): the replay buffer
+    holds the critic fit's episodes of the BC policy, learning starts at once, and BC (of the
+    BC policy itself, on the states BC learnt from) holds the actor near it with a coefficient
+    decayed linearly from ``sac_bc_coef`` to 0 by the phase's middle; after the phase the agent
+    has no regulariser. Return one row per evaluation (every ``eval_every`` steps): steps,
+    success, each pre-trained stage's α and the actor's mean log-std on its states."""
+    for t in range(len(own)):
+        model.replay_buffer.add(
+            own.observations[t : t + 1], own.next_observations[t : t + 1],
+            own.actions[t : t + 1], own.rewards[t : t + 1], own.terminals[t : t + 1],
+            [{"TimeLimit.truncated": False}],
+        )  # fmt: skip
+    model.learning_starts = 0
+    bc = _FadingBC(
+        config.sac_steps // 2, coef=config.sac_bc_coef, memory_size=len(observations),
+        seed=config.seeds("pretrain/sac-bc", 1)[0],
+    )  # fmt: skip
+    model.regularisers = [bc]
+    model.start_finetuning(PretrainData(torch.as_tensor(observations), torch.as_tensor(targets)))
+    rows, done = [], 0
+    while done < config.sac_steps:
+        steps = min(config.eval_every, config.sac_steps - done)
+        model.learn(steps, reset_num_timesteps=done == 0)
+        done += steps
+        rows.append({"steps": done, "success": evaluate(), **_entropy(model, own.observations)})
+    model.end_finetuning()
+    model.regularisers = []
+    return rows
+
+
+@torch.no_grad()
+def _entropies(model: RegularisedSAC, observations: np.ndarray) -> list[float | None]:
+    """Per stage, the policy's entropy (nats, −E log π(a|s) of sampled actions, tanh included)
+    on the states of ``observations`` of that stage; None for a stage without any."""
+    obs = torch.as_tensor(observations)
+    actor = model.actor
+    stages = obs[:, actor.one_hot_start : actor.one_hot_start + actor.n_heads].argmax(1)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        _, log_prob = actor.action_log_prob(obs)
+    return [
+        float(-log_prob[stages == k].mean()) if bool((stages == k).any()) else None
+        for k in range(actor.n_heads)
+    ]
+
+
+class _FadingBC(BehaviouralCloning):
+    """BC whose coefficient falls linearly from ``coef`` to 0 over ``horizon`` environment
+    steps (the SAC phase's protection, let go of before the phase ends)."""
+
+    def __init__(self, horizon: int, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.initial, self.horizon, self.env_steps = self.coef, max(horizon, 1), 0
+
+    def advance(self, env_steps: int) -> None:
+        self.env_steps += env_steps
+        self.coef = self.initial * max(0.0, 1 - self.env_steps / self.horizon)
+
+
+@torch.no_grad()
+def _entropy(model: RegularisedSAC, observations: np.ndarray) -> dict[str, float]:
+    """Each stage's α and the actor's mean log-std on its states (of ``observations``)."""
+    obs = torch.as_tensor(observations)
+    stages = obs[:, model.actor.one_hot_start : model.actor.one_hot_start + model.actor.n_heads]
+    alphas = model.ent_coefs(obs)
+    _, log_std, _ = model.actor.get_action_dist_params(obs)
+    row = {}
+    for k in stages.argmax(1).unique().tolist():
+        mine = stages.argmax(1) == k
+        row[f"alpha_stage{k}"] = float(alphas[mine].mean())
+        row[f"log_std_stage{k}"] = float(log_std[mine].mean())
+    return row
 
 
 def pretrain(config: PretrainConfig, cache: Path) -> Pretrained:
@@ -411,8 +546,7 @@ def _build(config: PretrainConfig, out: Path, cache: Path) -> None:
     model, summary = _train(config, env, cache)
     model.save(out / "model.zip")
 
-    seeds = config.seeds("pretrain/retained-episodes", config.retained_episodes)
-    retained = collect_transitions(env, functools.partial(_sample, model), seeds)
+    retained = _retain(config, env, model)
     retained.save(out / "transitions.npz")
     if isinstance(registry.families[config.agent], SACFamily):
         summary["critic"] = critic_check(model, retained)
@@ -420,6 +554,23 @@ def _build(config: PretrainConfig, out: Path, cache: Path) -> None:
     summary["key"], summary["key_inputs"] = content_key(inputs), inputs
     atomic_write_json(out / "config.json", asdict(config))
     atomic_write_json(out / "summary.json", summary)
+
+
+def _retain(config: PretrainConfig, env: StitchedEnv, model: RegularisedAlgorithm) -> Transitions:
+    """Transitions of the pre-trained policy's episodes: at least ``retained_episodes``, and
+    then more, whole, until ``retained_transitions`` are kept."""
+    parts = [
+        collect_transitions(
+            env, functools.partial(_sample, model),
+            config.seeds("pretrain/retained-episodes", config.retained_episodes),
+        )
+    ]  # fmt: skip
+    played = config.retained_episodes
+    while sum(map(len, parts)) < config.retained_transitions:
+        seed = config.seeds("pretrain/retained-episodes", 1, first=played)
+        parts.append(collect_transitions(env, functools.partial(_sample, model), seed))
+        played += 1
+    return Transitions.concatenate(parts)
 
 
 def open_pretrained(path: Path) -> Pretrained:

@@ -64,6 +64,13 @@ class Transitions:
     def __len__(self) -> int:
         return len(self.observations)
 
+    @classmethod
+    def concatenate(cls, parts: Sequence[Transitions]) -> Transitions:
+        """The transitions of ``parts``, in order, as one."""
+        return cls(
+            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)}
+        )
+
     def pretrain_data(self) -> PretrainData:
         """The states and expert actions as the regularisers take them."""
         return PretrainData(
@@ -263,17 +270,21 @@ def fit_critic(
     return history
 
 
-def _alpha(model: SAC) -> float:
-    """SAC's entropy coefficient α as its next update would use it."""
+def _alphas(model: SAC, observations: torch.Tensor) -> list[float]:
+    """SAC's entropy coefficient α at each of ``observations`` as its next update would use it
+    (its stage's, with one α per stage)."""
+    if hasattr(model, "ent_coefs"):
+        return model.ent_coefs(observations).tolist()
     if model.log_ent_coef is not None:
-        return float(torch.exp(model.log_ent_coef.detach()))
-    return float(model.ent_coef_tensor)
+        return [float(torch.exp(model.log_ent_coef.detach()))] * len(observations)
+    return [float(model.ent_coef_tensor)] * len(observations)
 
 
 def soft_returns(model: SAC, data: Transitions, samples: int = 8, seed: int = 0) -> np.ndarray:
     """The Monte-Carlo soft return of every transition of ``data`` (whole episodes of
     ``model``'s actor, in order): ``G_t = r_t + γ(1 − d_t)(G_{t+1} − α E_{a∼π}[log π(a|s_{t+1})])``,
-    the quantity SAC's critic estimates, with the agent's γ and current α. FPC's stitched env
+    the quantity SAC's critic estimates, with the agent's γ and current α (of each state's
+    stage, with one α per stage). FPC's stitched env
     ends every episode as ``terminated`` (success or time limit), so no return is cut short.
 
     The entropy term is the mean log-density of ``samples`` fresh actions per state (drawn with
@@ -287,14 +298,14 @@ def soft_returns(model: SAC, data: Transitions, samples: int = 8, seed: int = 0)
         torch.manual_seed(seed)
         _, log_prob = model.actor.action_log_prob(obs.repeat(samples, 1))
     entropy_term = log_prob.view(samples, len(obs)).mean(0).cpu().numpy()
-    alpha, gamma = _alpha(model), model.gamma
+    alphas, gamma = _alphas(model, obs), model.gamma
     returns = np.zeros(len(data), np.float64)
     after = 0.0  # G_{t+1} − α E[log π(·|s_{t+1})], of the step after t
     for t in reversed(range(len(data))):
         if data.terminals[t]:
             after = 0.0
         returns[t] = data.rewards[t] + gamma * after
-        after = returns[t] - alpha * float(entropy_term[t])
+        after = returns[t] - alphas[t] * float(entropy_term[t])
     return returns
 
 
