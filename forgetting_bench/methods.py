@@ -6,7 +6,10 @@ pre-training transitions in the replay buffer. It holds no code: an agent family
 (:mod:`forgetting_bench.agents.families`) reads it and builds the agent. Every parameter of a
 method is settable from a matrix as ``params.<method>.<field>``; the parameters of a regulariser
 are the typed data arguments of its ``__init__`` (numbers, strings, booleans, ``Literal``
-choices), with the class's defaults (FPC Table 1's coefficients) and the docs of its ``Args``.
+choices), with the class's defaults (FPC Table 1's coefficients) and the docs of its ``Args``,
+except ``seed``: a regulariser's randomness (BC's memory and batches, EWC's Fisher states)
+belongs to the run, so a method passes it ``derive_seed(run seed, "regulariser/<name>")``
+(:meth:`MethodConfig.regularisers`), and a matrix cannot set it to one value for every run seed.
 
 The registry (:data:`forgetting_bench.registry.methods`) holds the methods below and, for every
 registered regulariser, the method of fine-tuning with it alone (:func:`method_of_regulariser`).
@@ -25,8 +28,12 @@ from forgetting_bench import registry
 from forgetting_bench.config import coerce
 from forgetting_bench.errors import ConfigError, UnknownNameError
 from forgetting_bench.regularisers.base import Regulariser
+from forgetting_bench.seeding import derive_seed
 
 DATA_TYPES = (int, float, str, bool)
+
+RUN_SEEDED = "seed"
+"""A regulariser's argument that the run sets, not the matrix (:meth:`Uses.build`)."""
 
 
 @dataclass(frozen=True)
@@ -68,7 +75,7 @@ class Uses:
         found = []
         for name, argument in inspect.signature(cls.__init__).parameters.items():
             hint = hints.get(name)
-            if name == "self" or name in self.fixed or not _is_data(hint):
+            if name in ("self", RUN_SEEDED) or name in self.fixed or not _is_data(hint):
                 continue
             if argument.default is inspect.Parameter.empty:
                 raise ConfigError(
@@ -80,9 +87,20 @@ class Uses:
             found.append(Parameter(self.prefix + name, hint, default, doc))
         return found
 
-    def build(self, params: Mapping[str, Any]) -> Regulariser:
+    @property
+    def purpose(self) -> str:
+        """What its seed is derived for (:func:`~forgetting_bench.seeding.derive_seed`):
+        ``regulariser/<prefix><name>``, the same in every method that uses it so."""
+        return f"regulariser/{self.prefix}{self.regulariser}"
+
+    def build(self, params: Mapping[str, Any], seed: int) -> Regulariser:
+        """The regulariser with the method's ``params`` for the run seeded ``seed``: an
+        argument ``seed`` it has gets ``derive_seed(seed, self.purpose)``."""
+        cls = registry.regularisers[self.regulariser]
         arguments = {p.name.removeprefix(self.prefix): params[p.name] for p in self.parameters()}
-        return registry.regularisers[self.regulariser](**arguments, **self.fixed)
+        if RUN_SEEDED in inspect.signature(cls.__init__).parameters:
+            arguments[RUN_SEEDED] = derive_seed(seed, self.purpose)
+        return cls(**arguments, **self.fixed)
 
 
 @dataclass(frozen=True)
@@ -142,8 +160,8 @@ class Method:
         if self.train_last is not None and params["train_last"] < 1:
             raise ConfigError(f"invalid train_last={params['train_last']}; valid: >= 1")
         configured = MethodConfig(name, params)
-        try:
-            configured.regularisers()  # their own range checks, now rather than in a worker
+        try:  # their own range checks, now rather than in a worker (no seed enters one)
+            configured.regularisers(seed=0)
         except ConfigError as error:
             raise ConfigError(f"method {name!r}: {error}") from None
         return configured
@@ -179,9 +197,11 @@ class MethodConfig:
         """The actor's last layers that learn (the others frozen); None: all of them."""
         return self.params["train_last"] if self.method.train_last is not None else None
 
-    def regularisers(self) -> list[Regulariser]:
-        """The method's regularisers, built afresh (those with ``coef`` 0 left out)."""
-        built = [uses.build(self.params) for uses in self.method.regularisers]
+    def regularisers(self, seed: int) -> list[Regulariser]:
+        """The method's regularisers for the run seeded ``seed``, built afresh (those with
+        ``coef`` 0 left out); each one's ``seed`` is derived from the run's (:meth:`Uses.build`),
+        so that run seeds differ in what it draws."""
+        built = [uses.build(self.params, seed) for uses in self.method.regularisers]
         return [reg for reg in built if reg.coef != 0]
 
 

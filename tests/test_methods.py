@@ -10,7 +10,10 @@ from forgetting_bench import registry
 from forgetting_bench.errors import ConfigError, UnknownNameError
 from forgetting_bench.experiment.matrix import parse_matrix
 from forgetting_bench.methods import markdown_tables, method_of_regulariser
+from forgetting_bench.regularisers.bc import BehaviouralCloning
+from forgetting_bench.regularisers.ewc import EWC
 from forgetting_bench.regularisers.l2 import L2
+from forgetting_bench.seeding import derive_seed
 
 DOCS = Path(__file__).parents[1] / "docs" / "methods.md"
 
@@ -30,6 +33,24 @@ def test_every_regulariser_is_a_method_with_its_own_parameters() -> None:
     # Callables (the parameter selector, dist_params) and fixed arguments are not parameters.
     assert set(registry.methods["l2"].parameters()) == {"coef", "critic_coef"}
     assert "dist_params" not in registry.methods["kl"].parameters()
+
+
+def test_a_regulariser_s_seed_is_the_run_s_and_not_a_method_parameter() -> None:
+    """A regulariser's ``seed`` (BC's memory and batches, BCEL's, EWC's Fisher states) comes
+    from the run: ``regularisers(seed)`` passes each ``derive_seed(run seed,
+    "regulariser/<name>")``, so that run seeds differ in it; a matrix cannot set it (it would
+    replace the run's seed with one of its own). Built directly, a regulariser takes ``seed=``."""
+    for name in ("bc", "bcel", "ewc"):
+        assert "seed" not in registry.methods[name].parameters()
+        with pytest.raises(UnknownNameError, match=f"parameter of method '{name}' 'seed'"):
+            registry.methods[name].configure(name, {"seed": 3})
+    configured = registry.methods["ewc"].configure("ewc", {"n_states": 5})
+    seeds = [configured.regularisers(seed)[0].seed for seed in (0, 1, 0)]
+    assert seeds == [derive_seed(s, "regulariser/ewc") for s in (0, 1, 0)]
+    assert seeds[0] != seeds[1] and EWC(seed=7).seed == 7
+    (bc,) = registry.methods["bc"].configure("bc", {"memory_size": 5}).regularisers(3)
+    direct = BehaviouralCloning(memory_size=5, seed=derive_seed(3, "regulariser/bc"))
+    assert bc.memory.keep_indices(100).tolist() == direct.memory.keep_indices(100).tolist()
 
 
 @pytest.mark.parametrize(

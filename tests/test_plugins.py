@@ -152,7 +152,7 @@ def test_l1_is_a_method_with_its_arguments_as_parameters(monkeypatch) -> None:
     assert {name: p.default for name, p in parameters.items()} == {"coef": 1.0, "target": "actor"}
     assert parameters["coef"].doc == "λ, the weight of the penalty (per unit of parameter)."
     assert method.description == registry.regularisers["l1"].summary  # its one-line summary
-    (built,) = method.configure("l1", {"coef": 3}).regularisers()
+    (built,) = method.configure("l1", {"coef": 3}).regularisers(0)
     assert (type(built).__name__, built.coef) == ("L1", 3.0)
 
 
@@ -164,13 +164,13 @@ def test_bc_l2_combines_the_two_regularisers_with_prefixed_parameters(monkeypatc
     method = registry.methods["bc+l2"]
     defaults = {name: p.default for name, p in method.parameters().items()}
     assert defaults == {
-        "coef": 1.0, "memory_size": 10_000, "batch_size": 128, "seed": 0, "l2_coef": 1.0,
+        "coef": 1.0, "memory_size": 10_000, "batch_size": 128, "l2_coef": 1.0,
     }  # fmt: skip
     configured = method.configure("bc+l2", {"memory_size": 100, "l2_coef": 0.25})
-    bc, l2 = configured.regularisers()
+    bc, l2 = configured.regularisers(0)
     assert isinstance(bc, BehaviouralCloning) and bc.coef == 1.0
     assert isinstance(l2, L2) and (l2.coef, l2.target) == (0.25, "actor")
-    assert MethodConfig("bc+l2", configured.params).regularisers()[1].coef == 0.25
+    assert MethodConfig("bc+l2", configured.params).regularisers(0)[1].coef == 0.25
 
 
 def test_sac_slow_makes_sac_agents_with_the_smaller_learning_rate(monkeypatch) -> None:

@@ -104,13 +104,15 @@ class AgentFamily(ABC):
         data: PretrainData,
         memory: MemoryTransitions | None,
         reset: Sequence[str],
+        *,
+        seed: int,
     ) -> RegularisedAlgorithm:
-        """Fine-tuning begins: ``method``'s regularisers capture π_pre (BC's targets, EWC's
-        Fisher, KL's prior) from ``data``, episodic memory is filled from ``memory``, and only
-        then are the ``reset`` networks' output layers re-initialised (what is retained is the
-        pre-trained policy, not the re-initialised heads) and, for a method that trains the
-        actor's last layers alone, the others frozen."""
-        agent.regularisers = method.regularisers()
+        """Fine-tuning begins: ``method``'s regularisers for the run seeded ``seed`` capture
+        π_pre (BC's targets, EWC's Fisher, KL's prior) from ``data``, episodic memory is filled
+        from ``memory``, and only then are the ``reset`` networks' output layers re-initialised
+        (what is retained is the pre-trained policy, not the re-initialised heads) and, for a
+        method that trains the actor's last layers alone, the others frozen."""
+        agent.regularisers = method.regularisers(seed)
         if method.memory_size is not None:
             assert memory is not None, "episodic memory needs the pre-training transitions"
             m = memory
@@ -165,11 +167,13 @@ class AgentFamily(ABC):
         save_training_state(agent, directory)
 
     def resume(
-        self, directory: Path, env: Any, method: MethodConfig, **kwargs: Any
+        self, directory: Path, env: Any, method: MethodConfig, *, seed: int, **kwargs: Any
     ) -> RegularisedAlgorithm:
-        """The agent :meth:`save` wrote, with ``method``'s regularisers restored."""
+        """The agent :meth:`save` wrote, with ``method``'s regularisers (of the run seeded
+        ``seed``) restored."""
+        regularisers = method.regularisers(seed)
         agent = load_training_state(
-            self.algorithm, directory, env, method.regularisers(), device="cpu", **kwargs
+            self.algorithm, directory, env, regularisers, device="cpu", **kwargs
         )
         if method.train_last is not None:  # what is frozen is not in the saved state
             self.freeze_actor(agent, method.train_last)
@@ -257,7 +261,7 @@ class PPOFamily(AgentFamily):
 
     def check(self, name: str, method: MethodConfig) -> None:
         super().check(name, method)
-        if any(isinstance(reg, BCExpertLogLikelihood) for reg in method.regularisers()):
+        if any(isinstance(reg, BCExpertLogLikelihood) for reg in method.regularisers(seed=0)):
             raise ConfigError(
                 f"method {method.name!r} clones the expert's actions under a tanh-squashed "
                 f"Gaussian (SAC's); {name!r}'s policy is not one: use bc or kl"

@@ -65,6 +65,7 @@ from forgetting_bench.provenance import code_fingerprint, package_versions
 from forgetting_bench.regularisers.base import PretrainData
 from forgetting_bench.regularisers.functional import sb3_dist_params
 from forgetting_bench.runs.checkpoints import Checkpoints
+from forgetting_bench.runs.generators import own_generators
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.runs.resume import start_or_resume
 from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
@@ -394,10 +395,11 @@ class FineTuning:
         model = self.pretrained
         if self.method.from_scratch:
             model = self.config.family.new(type(model.policy), self.env, **self.settings)
-        self.model = self.config.family.start(model, self.method, self.data, None, ())
+        family = self.config.family
+        self.model = family.start(model, self.method, self.data, None, (), seed=self.seed)
 
     def resume(self, directory: Path) -> None:
-        self.model = self.config.family.resume(directory, self.env, self.method)
+        self.model = self.config.family.resume(directory, self.env, self.method, seed=self.seed)
 
     def evaluate(self, step: int) -> dict[str, Any]:
         config, model = self.config, self.model
@@ -429,7 +431,9 @@ def _run(
             index = step // config.eval_every
             chunk = derive_seed(seed, f"{config.testbed}/training-episode", index)
             config.family.learn(model, config.eval_every, chunk, first=step == config.eval_every)
-        row = run.evaluate(step)
+        # Its stochastic actions on generators of its own: training does not depend on it.
+        with own_generators(derive_seed(seed, f"{config.testbed}/evaluation-actions", step)):
+            row = run.evaluate(step)
         record.add(row, None)
         if work_dir is None:
             continue

@@ -9,7 +9,7 @@ from forgetting_bench.methods import Method, Uses
 BC_L2 = Method(
     "behavioural cloning of π_pre and L2 towards its trunk, together",
     regularisers=(
-        Uses("bc"),  # parameters coef, memory_size, batch_size, seed
+        Uses("bc"),  # parameters coef, memory_size, batch_size (its seed is the run's)
         Uses("l2", prefix="l2_", fixed={"target": "actor"}, defaults={"coef": 1.0}),
     ),
 )

@@ -110,7 +110,7 @@ def run_quadratic(config: QuadraticConfig, seed: int, method: MethodConfig) -> R
     if method.from_scratch:
         start = float(np.random.default_rng(derive_seed(seed, "quadratic/init")).normal())
     weight = Weight(start)
-    regularisers = method.regularisers()
+    regularisers = method.regularisers(seed)
     for regulariser in regularisers:  # the toy has one network: every regulariser protects it
         regulariser.start(weight, None)
     optimiser = torch.optim.SGD(weight.parameters(), lr=config.learning_rate)

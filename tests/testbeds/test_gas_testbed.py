@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 from forgetting_bench.errors import ConfigError
+from forgetting_bench.testbeds.gas import run as gas_run
 from forgetting_bench.testbeds.gas.run import GASConfig, check, run_gas
 from forgetting_bench.testbeds.robotic.metaworld_stages import ScriptedExpert
 
@@ -38,6 +40,26 @@ def test_a_run_measures_every_level_and_resumes_to_the_same_numbers(
     expected = [0.0, 4.0] if schedule == "linear" else [0.0, 1.0]
     assert np.isnan(metrics["frontier"][0]) and list(metrics["frontier"][1:]) == expected
     assert reference.summary["level0_drop"] >= 0
+
+
+def test_training_does_not_depend_on_the_evaluation_s_episodes(
+    make_method, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The evaluation's stochastic actions come from generators of its own, so two runs that
+    differ only in ``eval_episodes`` train the same weights, bit for bit."""
+    weights, advance = [], gas_run.Cell.advance
+
+    def recording(cell, step: int):
+        row = advance(cell, step)
+        weights.append({k: v.clone() for k, v in cell.model.policy.state_dict().items()})
+        return row
+
+    monkeypatch.setattr(gas_run.Cell, "advance", recording)
+    for episodes in (1, 2):
+        run_gas(GASConfig(**{**TINY, "eval_episodes": episodes}), 0, make_method("gas"))
+    one, two = weights[2], weights[5]  # after training, in either run
+    assert all(torch.equal(one[name], two[name]) for name in one)
+    assert not all(torch.equal(weights[0][name], one[name]) for name in one)  # it trained
 
 
 def test_scratch_acts_at_the_finest_level_alone(make_method) -> None:

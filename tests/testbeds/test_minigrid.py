@@ -16,7 +16,7 @@ from stable_baselines3.common.distributions import CategoricalDistribution
 from forgetting_bench import registry
 from forgetting_bench.agents.families import PPO_FAMILY
 from forgetting_bench.errors import ConfigError
-from forgetting_bench.testbeds import MULTIROOM_ID
+from forgetting_bench.testbeds import MULTIROOM_ID, discrete
 from forgetting_bench.testbeds.minigrid.env import MultiRoomCoverageEnv
 from forgetting_bench.testbeds.minigrid.run import MiniGridConfig, run_minigrid
 
@@ -130,3 +130,27 @@ def test_a_run_probes_every_room_and_resumes_to_the_same_numbers(
     assert finetune["kl_prior"].iloc[0] == 0 and scratch["kl_prior"].iloc[0] > 0
     cache = config.pretrain(0).parent
     assert len([p for p in cache.iterdir() if p.name.startswith("minigrid-")]) == 1
+
+
+def test_training_does_not_depend_on_the_evaluation_s_episodes(
+    make_method, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The evaluation's stochastic actions come from generators of its own, so two runs that
+    differ only in ``eval_episodes`` train the same weights, bit for bit (from one π_pre:
+    ``eval_episodes`` is also the pre-training's, and so in its artefact's key)."""
+    pretrain = MiniGridConfig.pretrain
+    monkeypatch.setattr(
+        MiniGridConfig, "pretrain", lambda c, seed: pretrain(MiniGridConfig(**TINY), seed)
+    )
+    weights, evaluate = [], discrete.FineTuning.evaluate
+
+    def recording(run, step: int):
+        weights.append({k: v.clone() for k, v in run.model.policy.state_dict().items()})
+        return evaluate(run, step)
+
+    monkeypatch.setattr(discrete.FineTuning, "evaluate", recording)
+    for episodes in (1, 3):
+        run_minigrid(MiniGridConfig(**{**TINY, "eval_episodes": episodes}), 0, make_method("bc"))
+    one, two = weights[2], weights[5]  # after training, in either run
+    assert all(torch.equal(one[name], two[name]) for name in one)
+    assert not all(torch.equal(weights[0][name], one[name]) for name in one)  # it trained

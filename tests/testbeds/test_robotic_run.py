@@ -19,6 +19,7 @@ from forgetting_bench.experiment.executor import run_cells
 from forgetting_bench.experiment.matrix import load_matrix, parse_matrix
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.rundir import RunDirectory
+from forgetting_bench.testbeds.robotic import learner as robotic_learner
 from forgetting_bench.testbeds.robotic import run as robotic
 from forgetting_bench.testbeds.robotic.env import SequenceExpert, make_robotic_sequence
 from forgetting_bench.testbeds.robotic.learner import evaluation_seeds, success_row
@@ -144,7 +145,7 @@ def test_bc_captures_pi_pre_before_the_last_layer_is_reset(started, reset: str) 
     model, prior, retained, settings = _load(started)
     config = dataclasses.replace(config, reset_last_layer=reset)
     critic_heads = _heads(model.critic)
-    model = _start_finetuning(SAC_FAMILY, model, method("bc"), config, retained, settings)
+    model = _start_finetuning(SAC_FAMILY, model, method("bc"), config, retained, settings, 0)
     (bc,) = model.regularisers
     stored = bc.memory.rows
     with torch.no_grad():
@@ -185,21 +186,110 @@ def test_a_method_s_parameters_reach_its_regularisers_from_the_registry() -> Non
     for name, spec in registry.methods.items():
         if len(spec.regularisers) != 1:
             continue
-        (reg,) = method(name, coef=3.0).regularisers()
+        (reg,) = method(name, coef=3.0).regularisers(0)
         assert type(reg) is registry.regularisers[spec.regularisers[0].regulariser]
         assert reg.coef == 3.0
-    (bc,) = method("bc", memory_size=40, batch_size=8).regularisers()
+    (bc,) = method("bc", memory_size=40, batch_size=8).regularisers(0)
     assert bc.memory.capacity == 40 and bc.memory.batch_size == 8
-    (kl,) = method("kl", mode="vpt", decay=0.99, floor=0.1).regularisers()
+    (kl,) = method("kl", mode="vpt", decay=0.99, floor=0.1).regularisers(0)
     assert (kl.mode, kl.decay, kl.floor) == ("vpt", 0.99, 0.1) and kl.replaces_entropy
-    assert [r.target for r in method("l2", critic_coef=0.5).regularisers()] == ["actor", "critic"]
-    (actor_only,) = method("l2").regularisers()  # critic_coef 0: no critic regulariser
+    assert [r.target for r in method("l2", critic_coef=0.5).regularisers(0)] == ["actor", "critic"]
+    (actor_only,) = method("l2").regularisers(0)  # critic_coef 0: no critic regulariser
     assert actor_only.target == "actor"
-    assert method("finetune").regularisers() == [] and method("em").regularisers() == []
+    assert method("finetune").regularisers(0) == [] and method("em").regularisers(0) == []
     assert method("em", memory_size=7).memory_size == 7 and method("finetune").memory_size is None
-    (vpt,) = method("vpt-kl-last").regularisers()  # VPT's KL with its own defaults
+    (vpt,) = method("vpt-kl-last").regularisers(0)  # VPT's KL with its own defaults
     assert (vpt.mode, vpt.coef, vpt.decay, vpt.floor) == ("vpt", 0.5, 0.9999, 0.05)
     assert method("vpt-kl-last").train_last == 2 and method("vpt-kl").train_last is None
+
+
+def test_the_regularisers_draw_from_the_run_s_seed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On one π_pre and one set of retained states, run seeds 0 and 1 keep different BC
+    memories (and draw different first batches) and average EWC's Fisher over different
+    states; the same run seed keeps the same."""
+    pretrain_of = robotic.pretrain  # every run seed on seed 0's pre-training: only the run differs
+    monkeypatch.setattr(
+        robotic, "pretrain", lambda c, cache: pretrain_of(dataclasses.replace(c, seed=0), cache)
+    )
+
+    def started(seed: int, name: str, **params: object):
+        learner = robotic.FamilyLearner(RoboticConfig(**TINY), seed, method(name, **params))
+        assert len(learner.retained) > 100  # more than either keeps: a subset is drawn
+        learner.start()
+        (regulariser,) = learner.model.regularisers
+        return regulariser
+
+    bc = [started(seed, "bc") for seed in (0, 1, 0)]
+    kept = [reg.memory.rows["observations"] for reg in bc]
+    batches = [reg.memory.sample()["observations"] for reg in bc]
+    assert not torch.equal(kept[0], kept[1]) and torch.equal(kept[0], kept[2])
+    assert not torch.equal(batches[0], batches[1]) and torch.equal(batches[0], batches[2])
+    ewc = [started(seed, "ewc", n_states=64) for seed in (0, 1, 0)]
+    fisher = [torch.cat([f.flatten() for f in reg.fisher.values()]) for reg in ewc]
+    assert not torch.equal(fisher[0], fisher[1]) and torch.equal(fisher[0], fisher[2])
+
+
+def _weights_at_evaluations(monkeypatch: pytest.MonkeyPatch) -> list[dict[str, torch.Tensor]]:
+    """Record the agent's weights at every evaluation (both paths evaluate with ``_evaluate``)
+    into the list returned."""
+    seen, evaluate = [], robotic._evaluate
+
+    def recording(family, model, *args, **kwargs):
+        seen.append({k: v.detach().clone() for k, v in model.policy.state_dict().items()})
+        return evaluate(family, model, *args, **kwargs)
+
+    monkeypatch.setattr(robotic, "_evaluate", recording)
+    return seen
+
+
+def test_training_does_not_depend_on_the_evaluation_s_episodes(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The evaluation's stochastic actions come from generators of its own, so two runs that
+    differ only in ``eval_episodes`` train the same weights, bit for bit (the evaluation at 0
+    plays before SAC's first update at 100)."""
+    weights = _weights_at_evaluations(monkeypatch)
+    for episodes in (1, 2):
+        config = RoboticConfig(**{**TINY, "steps": 150, "eval_every": 150,
+                                  "eval_episodes": episodes})  # fmt: skip
+        run_robotic(config, 0, method("finetune"))
+    one, two = weights[1], weights[3]  # after training, in either run
+    assert one.keys() == two.keys()
+    assert all(torch.equal(one[name], two[name]) for name in one)
+    assert not all(torch.equal(weights[0][name], one[name]) for name in one)  # it trained
+
+
+@pytest.mark.slow
+def test_the_evaluation_s_actions_are_the_run_seed_s_and_the_step_s(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Evaluating π_pre at step 0, run seed 1 plays the same actions alone and after seed 0 in
+    a seed batch: what the evaluation draws depends on its run's seed and step, not on what
+    was drawn before it."""
+    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path))  # seed 1's pre-training too
+    played: dict[tuple, np.ndarray] = {}
+    play = robotic_learner.run_episode
+
+    def recording(env, policy, seed: int, **options: int):
+        actions: list[np.ndarray] = []
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            actions.append(np.array(policy(obs)))
+            return actions[-1]
+
+        ended = play(env, act, seed, **options)
+        played.setdefault((seed, *sorted(options.items())), np.stack(actions))  # step 0's
+        return ended
+
+    monkeypatch.setattr(robotic_learner, "run_episode", recording)
+    config = RoboticConfig(**{**TINY, "steps": 150, "eval_every": 150})
+    run_robotic(config, 1, method("finetune"))
+    alone = dict(played)
+    played.clear()
+    robotic.run_robotic_seeds(config, [0, 1], method("finetune"), [None, None])
+    assert len(alone) == 2 * 3 and set(alone) < set(played)  # 2 layouts x (sequence, 2 stages)
+    for episode, actions in alone.items():
+        np.testing.assert_array_equal(played[episode], actions)
 
 
 def test_a_cell_s_pretraining_is_checked_when_its_config_is_made() -> None:

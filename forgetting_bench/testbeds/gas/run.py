@@ -58,6 +58,7 @@ from forgetting_bench.gas.levels import Levels
 from forgetting_bench.gas.schedules import Fixed, Linear, Schedule, Triggered
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.runs.checkpoints import Checkpoints
+from forgetting_bench.runs.generators import own_generators
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.runs.resume import start_or_resume
 from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
@@ -238,7 +239,7 @@ class Cell:
         self.model.start_finetuning()
 
     def resume(self, directory: Path) -> None:
-        self.model = PPO_FAMILY.resume(directory, self.env, MethodConfig("scratch"))
+        self.model = PPO_FAMILY.resume(directory, self.env, MethodConfig("scratch"), seed=self.seed)
         state = json.loads((directory / GAS_STATE).read_text(encoding="utf-8"))
         self.growth.returns = [float(r) for r in state["returns"]]
         self.growth.schedule.load_state_dict(state["schedule"])
@@ -264,12 +265,15 @@ class Cell:
         return self.evaluate(step, self.growth.returns[ended:])
 
     def evaluate(self, step: int, returns: list[float]) -> dict[str, Any]:
+        """The metrics row at ``step``; the policy acts on generators of its own, seeded from
+        ``(seed, step)``, so that training does not depend on the evaluation."""
         config = self.config
         row: dict[str, Any] = {"step": step}
-        for k, env in enumerate(self.eval_envs):
-            purpose = f"gas/evaluation/level{k}"
-            starts = seeded_starts(env, self.seed, purpose, config.eval_episodes)
-            row[f"level{k}"] = success_rate(self.model, starts)
+        with own_generators(derive_seed(self.seed, "gas/evaluation-actions", step)):
+            for k, env in enumerate(self.eval_envs):
+                purpose = f"gas/evaluation/level{k}"
+                starts = seeded_starts(env, self.seed, purpose, config.eval_episodes)
+                row[f"level{k}"] = success_rate(self.model, starts)
         row["success"] = row[f"level{len(self.eval_envs) - 1}"]
         row["frontier"] = self.growth.frontier
         row["return"] = float(np.mean(returns)) if returns else np.nan

@@ -31,7 +31,10 @@ Seeds: everything random derives from the run's seed
 (:func:`~forgetting_bench.seeding.derive_seed`). The evaluation is one fixed set of layouts per
 run seed, the same at every evaluation point, so a curve moves with the policy rather than with
 the draw of layouts; episode ``e`` of stage ``k`` on its own has the layout of stage ``k`` in the
-whole-sequence episode ``e``.
+whole-sequence episode ``e``. Its stochastic actions come from generators of its own, seeded from
+``(seed, step)``, so that training does not depend on ``eval_episodes``; the regularisers' seeds
+(BC's memory and batches, EWC's Fisher states) are the run's too
+(:meth:`~forgetting_bench.methods.MethodConfig.regularisers`).
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ from forgetting_bench.metrics.forgetting import forgetting
 from forgetting_bench.metrics.probes import ACTIVATIONS, cka_per_layer, kl_from_prior
 from forgetting_bench.regularisers.functional import sb3_dist_params
 from forgetting_bench.runs.checkpoints import Checkpoints
+from forgetting_bench.runs.generators import own_generators
 from forgetting_bench.runs.result import RunResult
 from forgetting_bench.runs.resume import Record, resume
 from forgetting_bench.runs.rundir import CHECKPOINTS, SB3_LOG, write_progress
@@ -349,8 +353,14 @@ class _Cell:
         return step == self.config.eval_every
 
     def measure(self, step: int) -> None:
-        """Evaluate at ``step``, and log, report and checkpoint it into the run directory."""
-        row, loglik = self.learner.evaluate(step, self.known)
+        """Evaluate at ``step``, and log, report and checkpoint it into the run directory.
+
+        The evaluation acts on generators of its own, seeded from ``(seed, step)``
+        (:func:`~forgetting_bench.runs.generators.own_generators`): training draws as if it had
+        not run, so that it does not depend on ``eval_episodes``, and a seed's evaluation is the
+        same batched or alone."""
+        with own_generators(derive_seed(self.seed, "evaluation-actions", step)):
+            row, loglik = self.learner.evaluate(step, self.known)
         self.record.add(row, loglik)
         if self.work_dir is None:
             return
@@ -398,11 +408,12 @@ class FamilyLearner(Learner):
 
     def start(self) -> None:
         self.model = _start_finetuning(
-            self.family, self.pretrained, self.method, self.config, self.retained, self.settings
-        )
+            self.family, self.pretrained, self.method, self.config, self.retained, self.settings,
+            self.seed,
+        )  # fmt: skip
 
     def resume(self, directory: Path) -> None:
-        self.model = self.family.resume(directory, self.env, self.method)
+        self.model = self.family.resume(directory, self.env, self.method, seed=self.seed)
 
     def open_evaluation(self) -> None:
         self.eval_env = make_robotic_sequence(self.config.sequence)
@@ -457,17 +468,18 @@ def _start_finetuning(
     config: RoboticConfig,
     retained: Transitions,
     settings: dict[str, Any],
+    seed: int,
 ) -> RegularisedAlgorithm:
     """The agent fine-tuning starts from: the pre-trained one (or a fresh one of the same
-    architecture, from scratch) with the method started on π_pre, then (optionally) its heads
-    re-initialised."""
+    architecture, from scratch) with the method (of the run seeded ``seed``) started on π_pre,
+    then (optionally) its heads re-initialised."""
     reset = RESETS[config.reset_last_layer]
     if method.from_scratch:
         model = family.new(
             type(model.policy), model.env, policy_kwargs=model.policy_kwargs, **settings
         )
         reset = ()
-    return family.start(model, method, retained.pretrain_data(), retained, reset)
+    return family.start(model, method, retained.pretrain_data(), retained, reset, seed=seed)
 
 
 def _evaluate(
