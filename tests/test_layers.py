@@ -18,7 +18,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "forgetting_bench"
 LAYERS: dict[str, int] = {
     # 0: foundation, importable by everything
     "errors": 0, "config": 0, "storage": 0, "seeding": 0, "data": 0, "provenance": 0,
-    "registry": 0, "threads": 0,
+    "registry": 0, "threads": 0, "numerics": 0,
     "regularisers": 1,
     "metrics": 2,
     "methods": 3,

@@ -318,10 +318,11 @@ SAC_FAMILY = SACFamily(
     # SPEC §3.1 (CW's SAC): one gradient step per environment step, automatic entropy.
     dict(learning_rate=1e-3, batch_size=128, buffer_size=100_000, learning_starts=1_000,
          gamma=0.99, tau=0.005, ent_coef="auto"),
-    options=("buffer_size", "learning_starts"),
+    options=("buffer_size", "learning_starts", "ent_coef_per_stage"),
     description="SAC with Continual World's settings (FPC App. B.1) and its multi-head network",
 )  # fmt: skip
-"""SAC with SPEC §3.1's hyperparameters; a testbed sets ``buffer_size`` and ``learning_starts``."""
+"""SAC with Continual World's hyperparameters (FPC App. B.1); a testbed sets ``buffer_size``,
+``learning_starts`` and ``ent_coef_per_stage``."""
 
 PPO_FAMILY = PPOFamily(
     RegularisedPPO,

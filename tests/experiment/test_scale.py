@@ -69,7 +69,8 @@ def test_ray_runs_a_batch_of_seeds_into_their_own_run_directories(tmp_path: Path
         '[[experiment]]\ntestbed = "robotic"\nmethods = ["finetune"]\nseeds = 2\n'
         'params = { sequence = "hammer-push-wall", steps = 200, eval_every = 100, '
         "eval_episodes = 1, width = 16, depth = 1, pretrain_episodes = 2, pretrain_epochs = 2, "
-        "learning_starts = 50, buffer_size = 1000, probe_states = 32 }\n"
+        "learning_starts = 50, buffer_size = 1000, probe_states = 32, "
+        "pretrain_retained_transitions = 50 }\n"
     )
     env = {**os.environ, "FORGETTING_BENCH_CACHE": str(tmp_path / "cache")}
     out = tmp_path / "out"

@@ -23,7 +23,7 @@ from forgetting_bench.testbeds.robotic.run import RoboticConfig, run_robotic
 TINY = RoboticConfig(
     sequence="drawer-close-push-wall", steps=400, eval_every=200, eval_episodes=1, width=16,
     depth=1, pretrain="play", pretrain_episodes=4, pretrain_epochs=5, learning_starts=100,
-    buffer_size=2_000, n_steps=200, probe_states=64,
+    buffer_size=2_000, n_steps=200, probe_states=64, pretrain_retained_transitions=100,
 )  # fmt: skip
 
 

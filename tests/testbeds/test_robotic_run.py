@@ -38,7 +38,7 @@ from forgetting_bench.testbeds.robotic.sequences import load_sequence
 TINY = dict(
     sequence="drawer-pick", steps=300, eval_every=150, eval_episodes=1, width=16, depth=1,
     pretrain_episodes=2, pretrain_epochs=2, learning_starts=100, buffer_size=1_000,
-    probe_states=64,
+    probe_states=64, pretrain_retained_transitions=100,
 )  # fmt: skip
 
 
@@ -70,7 +70,8 @@ def test_a_finetuning_run_records_success_per_stage_and_the_probes(cache: Path) 
     assert metrics["step"].tolist() == [0, 150, 300]
     success = ["success", "all_solved", "stage0", "stage1"]
     success += [f"{c}_det" for c in success]  # the deterministic episode, beside the stochastic
-    for column in (*success, "expert_loglik", "prior_loglik", "kl_prior"):
+    for column in (*success, "expert_loglik", "prior_loglik", "kl_prior", "alpha",
+                   "log_std_stage1"):  # fmt: skip
         assert column in metrics and metrics[column].notna().all()
     assert metrics[success].stack().between(0, 1).all()
     assert (metrics["success"] >= metrics["all_solved"]).all()
@@ -227,6 +228,24 @@ def test_the_regularisers_draw_from_the_run_s_seed(monkeypatch: pytest.MonkeyPat
     ewc = [started(seed, "ewc", n_states=64) for seed in (0, 1, 0)]
     fisher = [torch.cat([f.flatten() for f in reg.fisher.values()]) for reg in ewc]
     assert not torch.equal(fisher[0], fisher[1]) and torch.equal(fisher[0], fisher[2])
+
+
+def test_a_run_says_what_its_memories_hold() -> None:
+    """``memory_held``: BC's and EM's memories hold what pre-training retained, which is fewer
+    than a ``memory_size`` above it (said, not hidden), and all of a smaller one."""
+    for name in ("bc", "em"):
+        learner = robotic.FamilyLearner(RoboticConfig(**TINY), 0, method(name, memory_size=10**6))
+        learner.start()
+        retained = len(learner.retained)
+        held = retained if name == "bc" else min(retained, TINY["buffer_size"] - 1)
+        assert learner.summary() == {"memory_held": {name: held},
+                                     "retained_transitions": retained}  # fmt: skip
+        small = robotic.FamilyLearner(RoboticConfig(**TINY), 0, method(name, memory_size=40))
+        small.start()
+        assert small.summary()["memory_held"] == {name: 40}
+    learner = robotic.FamilyLearner(RoboticConfig(**TINY), 0, method("finetune"))
+    learner.start()
+    assert learner.summary() == {}
 
 
 def _weights_at_evaluations(monkeypatch: pytest.MonkeyPatch) -> list[dict[str, torch.Tensor]]:

@@ -52,6 +52,7 @@ import torch
 from stable_baselines3.common.logger import Logger
 
 from forgetting_bench import registry
+from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
 from forgetting_bench.agents.families import AgentFamily
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
 from forgetting_bench.agents.sb3_logging import make_logger
@@ -61,7 +62,8 @@ from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.cka import linear_cka
 from forgetting_bench.metrics.forgetting import forgetting
 from forgetting_bench.metrics.probes import ACTIVATIONS, cka_per_layer, kl_from_prior
-from forgetting_bench.regularisers.functional import sb3_dist_params
+from forgetting_bench.regularisers.functional import GaussianParams, sb3_dist_params
+from forgetting_bench.regularisers.memory import StateMemory
 from forgetting_bench.runs.checkpoints import Checkpoints
 from forgetting_bench.runs.generators import own_generators
 from forgetting_bench.runs.result import RunResult
@@ -81,6 +83,7 @@ SCRATCH_IGNORES = frozenset({
     "reset_last_layer",  # a fine-tuning option of the pre-trained agent
     "coef", "memory",  # what cells recorded as params before methods had their own
     "pretrain", "pretrain_episodes", "pretrain_epochs", "pretrain_sac_steps",  # probes only
+    "pretrain_eval_every", "pretrain_retained_transitions", "pretrain_target_entropy",
     "pretrain_critic_epochs", "pretrain_labelled_episodes", "pretrain_idm_window",
     "probe_states",
 })  # fmt: skip
@@ -110,8 +113,8 @@ class RoboticConfig:
     depth: int = 4
     """Layers of the CW trunk."""
     pretrain: Literal[
-        "bc", "sac", "bc+sac", "bc+critic", "play", "play+critic", "vpt", "vpt+critic",
-        "vpt-true", "vpt-labelled",
+        "bc", "sac", "bc+sac", "bc+critic", "bc+critic+sac", "play", "play+critic", "vpt",
+        "vpt+critic", "vpt-true", "vpt-labelled",
     ] = "bc"  # fmt: skip
     """How the pre-trained stages are learnt (see :mod:`.pretrained`); ``play`` and
     ``play+critic`` learn from play data, which method ``ptgm`` needs (PTGM learns from it);
@@ -123,7 +126,16 @@ class RoboticConfig:
     pretrain_epochs: int = 100
     """BC epochs."""
     pretrain_sac_steps: int = 200_000
-    """The most SAC pre-training steps (``sac``, ``bc+sac``)."""
+    """The most SAC pre-training steps (``sac``, ``bc+sac``); the SAC phase's steps
+    (``bc+critic+sac``)."""
+    pretrain_eval_every: int = 10_000
+    """SAC pre-training steps between evaluations (``sac``, ``bc+sac``: when to check whether
+    to stop; ``bc+critic+sac``: the rows of its ``summary.json``'s ``sac_phase``)."""
+    pretrain_retained_transitions: int = 10_000
+    """The fewest transitions of π_pre's episodes kept for BC, EWC and EM (whole episodes are
+    played until there are this many): FPC's memory size, 10,000 (Table 1), so that BC's and
+    EM's memories of that size are full; ``summary.json``'s ``memory_held`` says what each
+    memory held."""
     pretrain_critic_epochs: int = 20
     """Passes of the critic fit (``bc+critic``)."""
     pretrain_labelled_episodes: int = 10
@@ -134,6 +146,13 @@ class RoboticConfig:
     reset_last_layer: Literal["none", "actor+critic", "actor"] = "none"
     """Re-initialise the output heads before fine-tuning, after the regularisers have captured
     π_pre (FPC Fig. 13 resets the policy's and the critics' last layer: ``actor+critic``)."""
+    ent_coef_per_stage: bool = False
+    """SAC: one entropy coefficient α per stage, chosen by the stage one-hot (Continual World's
+    per-task α), in pre-training and fine-tuning: a new stage's α starts at SAC's initial 1.0
+    while the pre-trained stages keep theirs."""
+    pretrain_target_entropy: Literal["sac", "prior"] = "sac"
+    """With ``ent_coef_per_stage``: each pre-trained stage's α is tuned towards SB3's −|A|
+    (``sac``) or towards π_pre's own entropy there (``prior``; see :mod:`.pretrained`)."""
     learning_starts: int = 1_000
     """Off-policy steps of random actions before learning (also after loading π_pre)."""
     buffer_size: int = 100_000
@@ -153,7 +172,8 @@ class RoboticConfig:
         require_choices(self)
         require_positive(self, "steps", "eval_every", "eval_episodes", "width", "depth",
                          "pretrain_episodes", "pretrain_epochs", "buffer_size", "n_steps",
-                         "probe_states", "threads")  # fmt: skip
+                         "probe_states", "threads", "pretrain_eval_every",
+                         "pretrain_retained_transitions")  # fmt: skip
         require(
             self.steps % self.eval_every == 0,
             f"invalid steps={self.steps}; valid: a multiple of eval_every={self.eval_every}",
@@ -174,10 +194,14 @@ class RoboticConfig:
             sequence=self.sequence, agent=self.agent, method=self.pretrain, width=self.width,
             depth=self.depth,
             expert_episodes=self.pretrain_episodes, bc_epochs=self.pretrain_epochs,
-            sac_steps=self.pretrain_sac_steps, critic_episodes=self.pretrain_episodes,
+            sac_steps=self.pretrain_sac_steps, eval_every=self.pretrain_eval_every,
+            critic_episodes=self.pretrain_episodes,
             critic_epochs=self.pretrain_critic_epochs,
             labelled_episodes=self.pretrain_labelled_episodes,
-            idm_window=self.pretrain_idm_window, seed=seed,
+            idm_window=self.pretrain_idm_window,
+            retained_transitions=self.pretrain_retained_transitions,
+            ent_coef_per_stage=self.ent_coef_per_stage,
+            target_entropy=self.pretrain_target_entropy, seed=seed,
         )  # fmt: skip
 
 
@@ -430,6 +454,19 @@ class FamilyLearner(Learner):
     def save(self, directory: Path) -> None:
         self.family.save(self.model, directory)
 
+    def summary(self) -> dict:
+        """What the method's memories hold (``memory_held``): the pre-training states of each
+        memory regulariser (BC's, BCEL's) and the transitions of episodic memory, against the
+        ``memory_size`` configured; fewer when pre-training retained fewer."""
+        held = {
+            reg.name: len(reg.memory)
+            for reg in self.model.regularisers
+            if isinstance(getattr(reg, "memory", None), StateMemory)
+        }
+        if isinstance(getattr(self.model, "replay_buffer", None), EpisodicMemoryBuffer):
+            held["em"] = self.model.replay_buffer.n_protected
+        return {"memory_held": held, "retained_transitions": len(self.retained)} if held else {}
+
 
 def _settings(
     family: AgentFamily, config: RoboticConfig, seed: int, method: MethodConfig
@@ -510,8 +547,28 @@ def _evaluate(
     row["kl_prior"] = kl_from_prior(
         family.policy_network(prior), family.policy_network(model.policy), obs, sb3_dist_params
     )
+    row |= _entropy(family, model, probes)
     row |= _cka(family, prior, model.policy, probes, known)
     return row, loglik
+
+
+@torch.no_grad()
+def _entropy(family: AgentFamily, model: RegularisedAlgorithm, probes: Probes) -> dict[str, float]:
+    """SAC's entropy coefficient (``alpha``, or ``alpha_stage<k>`` with one per stage) and the
+    actor's mean log-std on each pre-trained stage's probe states (``log_std_stage<k>``): how
+    far the policy's spread is from where SAC's entropy target pulls it."""
+    row: dict[str, float] = {}
+    if getattr(model, "ent_coef_per_stage", False):
+        for k, value in enumerate(torch.exp(model.log_ent_coef.detach()).tolist()):
+            row[f"alpha_stage{k}"] = value
+    elif hasattr(model, "ent_coefs"):
+        row["alpha"] = float(model.ent_coefs(probes.observations[:1])[0])
+    params = sb3_dist_params(family.policy_network(model.policy), probes.observations)
+    if isinstance(params, GaussianParams):
+        log_std = params.log_std.expand_as(params.mean).mean(dim=1)
+        for k in np.unique(probes.stages):
+            row[f"log_std_stage{k}"] = float(log_std[torch.as_tensor(probes.stages == k)].mean())
+    return row
 
 
 @torch.no_grad()
