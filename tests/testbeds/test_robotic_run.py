@@ -463,7 +463,9 @@ def test_the_report_compares_methods_and_moves_with_its_directory(tmp_path: Path
     tables = results / "report" / "tables"
     table = (tables / "robotic_forward_transfer.csv").read_text()
     assert table.splitlines()[0] == "setting,scratch,finetune,bc"
-    assert table.splitlines()[1].split(",")[1].startswith('"0.00')  # scratch against itself
+    # Scratch against itself: 0, or undefined (—) where neither has any success to compare.
+    itself = table.splitlines()[1].split(",")[1]
+    assert itself == "—" or itself.startswith('"0.00'), itself
     stages = (tables / "robotic_stage_transfer.csv").read_text().splitlines()
     assert len(stages) == 3 and "pick-place-v3 (pre-trained)" in stages[2]
     forgetting = (tables / "robotic_forgetting.csv").read_text().splitlines()
