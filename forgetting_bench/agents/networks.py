@@ -121,6 +121,11 @@ class MultiHeadActor(BasePolicy):
         )
         return data
 
+    @property
+    def one_hot_slice(self) -> slice:
+        """Where the stage one-hot sits in an observation."""
+        return slice(self.one_hot_start, self.one_hot_start + self.n_heads)
+
     def latent(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The trunk's output ``(B, width)`` and the stage one-hot ``(B, n_heads)`` of ``obs``."""
         features = self.extract_features(obs, self.features_extractor)

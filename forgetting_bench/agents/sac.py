@@ -32,9 +32,9 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
         off: α is 0 in the actor loss and in the critic's target (``train/ent_coef`` logs 0),
         and an automatic α is not learned (it keeps its value for after the phase).
     :param ent_coef_per_stage: one entropy coefficient α per stage of a stitched sequence,
-        each selected by the observation's stage one-hot (the multi-head network's), as Continual
-        World's SAC keeps one log α per task (Wołczyk et al. 2021, its ``all_log_alpha``), learnt from that stage's samples
-        alone: a stage whose policy is already narrow (π_pre's) keeps its own α while a new
+        each selected by the observation's stage one-hot (the multi-head network's), as
+        Continual World's SAC keeps one log α per task (Wołczyk et al. 2021, its
+        ``all_log_alpha``), learnt from that stage's samples alone: a stage whose policy is already narrow (π_pre's) keeps its own α while a new
         stage's starts from ``ent_coef``'s initial value. Needs ``ent_coef="auto"`` and a policy
         whose actor has ``one_hot_start`` and ``n_heads`` (:class:`~.networks.CWSACPolicy`).
         Each stage's α is tuned towards the entropy of :attr:`stage_target_entropy` (SB3's
@@ -74,8 +74,7 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
         assert self.log_ent_coef is not None
         if not self.ent_coef_per_stage:
             return self.log_ent_coef
-        actor = self.policy.actor
-        one_hot = observations[:, actor.one_hot_start : actor.one_hot_start + actor.n_heads]
+        one_hot = observations[:, self.policy.actor.one_hot_slice]
         return (one_hot.to(self.log_ent_coef.dtype) @ self.log_ent_coef).reshape(-1, 1)
 
     def _target_entropy(self, observations: th.Tensor) -> th.Tensor | float:
@@ -83,9 +82,8 @@ class RegularisedSAC(RegularisedAlgorithm, SAC):
         assert isinstance(self.target_entropy, float)
         if not self.ent_coef_per_stage or self.stage_target_entropy is None:
             return self.target_entropy
-        actor = self.policy.actor
         targets = [self.target_entropy if t is None else t for t in self.stage_target_entropy]
-        one_hot = observations[:, actor.one_hot_start : actor.one_hot_start + actor.n_heads]
+        one_hot = observations[:, self.policy.actor.one_hot_slice]
         return (one_hot.float() @ th.tensor(targets, device=self.device)).reshape(-1, 1)
 
     def ent_coefs(self, observations: th.Tensor) -> th.Tensor:

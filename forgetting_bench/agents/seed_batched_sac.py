@@ -116,9 +116,7 @@ class SeedBatchedSAC:
         self.per_stage = getattr(first, "ent_coef_per_stage", False)
         if any(getattr(m, "ent_coef_per_stage", False) != self.per_stage for m in members):
             raise ValueError("seeds of one batch must all have, or all not have, one α per stage")
-        self.one_hot = slice(
-            first.actor.one_hot_start, first.actor.one_hot_start + first.actor.n_heads
-        )
+        self.one_hot = first.actor.one_hot_slice
         if self.learns_alpha:
             stacked = torch.stack([m.log_ent_coef.detach() for m in members])  # (S, 1 or H)
             self.log_alpha = nn.Parameter(stacked.to(self.device))

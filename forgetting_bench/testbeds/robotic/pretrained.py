@@ -13,16 +13,17 @@ the same pre-training reuses one model. Methods (SPEC §1.3, issue 4):
   Monte-Carlo policy evaluation, regressed onto the soft returns of ``critic_episodes`` of its
   episodes for ``critic_epochs`` passes): a pre-trained actor and a critic that knows its
   values on the pre-trained stages — but only at the BC policy's own, nearly deterministic,
-  actions, with the actor far from where SAC's own updates would leave it (its entropy far
-  below SAC's target, its action gradient ∂Q/∂a large and pointing away from the expert's
-  action: ``docs/results/push-wall-diagnosis``);
+  actions: the actor is not at a stationary point of SAC's actor loss (its entropy far below
+  SAC's target, ∂Q/∂a large, a fifth of random actions rated above its own), and SAC's first
+  updates move it off the stage (``docs/results/push-wall-diagnosis``);
 - ``bc+critic+sac``: ``bc+critic``, then ``sac_steps`` steps of SAC on the pre-trained stages
   (the replay buffer started with the critic fit's episodes, no random-action warm-up), its
   actor held near the BC policy by BC (KL to the BC policy on the expert's states, coefficient
-  ``sac_bc_coef``, decayed linearly to 0 over the phase's first half, so that the agent handed
-  to fine-tuning is one that SAC's own updates keep): what FPC's SAC-trained π_pre has — a
-  critic fitted by SAC to the actions SAC takes, α and the policy's entropy where SAC's
-  automatic tuning puts them — from a BC start (our protocol; FPC pre-trains by SAC alone);
+  ``sac_bc_coef``, decayed linearly to 0 over the phase's first half): meant to hand
+  fine-tuning what FPC's SAC-trained π_pre has — a critic fitted by SAC to the actions SAC
+  takes, α and the policy's entropy where SAC's tuning puts them — from a BC start (our
+  protocol; FPC pre-trains by SAC alone). Measured on ``main:laptop``, the phase itself loses
+  push-wall within 1,000 steps (``docs/results/push-wall-diagnosis``);
 - ``play``, ``play+critic``: BC of the actions of task-agnostic play data (PTGM's dataset,
   :mod:`.play`: ``expert_episodes`` episodes of the whole sequence, seeded ``seed``, from the
   same cache), then for ``play+critic`` the critic fitted as for ``bc+critic``: the
@@ -488,7 +489,7 @@ def _entropies(model: RegularisedSAC, observations: np.ndarray) -> list[float | 
     on the states of ``observations`` of that stage; None for a stage without any."""
     obs = torch.as_tensor(observations)
     actor = model.actor
-    stages = obs[:, actor.one_hot_start : actor.one_hot_start + actor.n_heads].argmax(1)
+    stages = obs[:, actor.one_hot_slice].argmax(1)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         _, log_prob = actor.action_log_prob(obs)
@@ -515,12 +516,12 @@ class _FadingBC(BehaviouralCloning):
 def _entropy(model: RegularisedSAC, observations: np.ndarray) -> dict[str, float]:
     """Each stage's α and the actor's mean log-std on its states (of ``observations``)."""
     obs = torch.as_tensor(observations)
-    stages = obs[:, model.actor.one_hot_start : model.actor.one_hot_start + model.actor.n_heads]
+    stages = obs[:, model.actor.one_hot_slice].argmax(1)
     alphas = model.ent_coefs(obs)
     _, log_std, _ = model.actor.get_action_dist_params(obs)
     row = {}
-    for k in stages.argmax(1).unique().tolist():
-        mine = stages.argmax(1) == k
+    for k in stages.unique().tolist():
+        mine = stages == k
         row[f"alpha_stage{k}"] = float(alphas[mine].mean())
         row[f"log_std_stage{k}"] = float(log_std[mine].mean())
     return row
