@@ -39,6 +39,7 @@ import torch
 
 from forgetting_bench.errors import ForgettingBenchError
 from forgetting_bench.experiment.matrix import load_matrix
+from forgetting_bench.metrics.probes import kl_from_prior
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.testbeds.robotic.check import run_episode
 from forgetting_bench.testbeds.robotic.run import FamilyLearner, RoboticConfig
@@ -96,13 +97,11 @@ def _success(actor, env, stage: int, seeds: list[int]) -> float:
 def _policy_probe(actor, prior, obs: torch.Tensor) -> dict[str, float]:
     mean, log_std, _ = actor.get_action_dist_params(obs)
     mean0, log_std0, _ = prior.get_action_dist_params(obs)
-    var, var0 = torch.exp(2 * log_std), torch.exp(2 * log_std0)
-    kl = (log_std - log_std0 + (var0 + (mean0 - mean) ** 2) / (2 * var) - 0.5).sum(1)
     return {
         "action_shift": float((torch.tanh(mean) - torch.tanh(mean0)).abs().mean()),
         "log_std": float(log_std.mean()),
         "log_std_pre": float(log_std0.mean()),
-        "kl_prior": float(kl.mean()),
+        "kl_prior": kl_from_prior(prior, actor, obs),  # KL(π_pre ‖ π), pre-tanh, as a cell's
     }
 
 
