@@ -9,9 +9,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import math
 import os
 import signal
 import sys
+import tempfile
 import threading
 import typing
 from collections.abc import Iterator, Sequence
@@ -55,7 +57,7 @@ def _add_config_options(
         if f.name in skip:
             continue
         hint = hints[f.name]
-        flag = "--" + (f.name if len(f.name) == 1 else f.name.replace("_", "-"))
+        flag = _flag(f.name)
         kwargs: dict[str, Any] = {"dest": f.name, "default": f.default}
         if typing.get_origin(hint) is typing.Literal:
             kwargs["choices"] = typing.get_args(hint)
@@ -66,6 +68,11 @@ def _add_config_options(
         parser.add_argument(flag, help=f"{docs[f.name]} (default: {f.default})", **kwargs)
 
 
+def _flag(field: str) -> str:
+    """The option of a config field: ``--pretrain-episodes`` for ``pretrain_episodes``."""
+    return "--" + (field if len(field) == 1 else field.replace("_", "-"))
+
+
 def _task_list(text: str) -> tuple[str, ...]:
     """A comma-separated list (of task names); '' is none."""
     return tuple(name.strip() for name in text.split(",") if name.strip())
@@ -74,9 +81,9 @@ def _task_list(text: str) -> tuple[str, ...]:
 def _config_from_args(cls: type, args: argparse.Namespace) -> Any:
     from forgetting_bench.config import from_mapping
 
+    given = [f.name for f in dataclasses.fields(cls) if hasattr(args, f.name)]
     return from_mapping(
-        cls,
-        {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)},
+        cls, {name: getattr(args, name) for name in given}, written={n: _flag(n) for n in given}
     )
 
 
@@ -240,8 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cmd_list(args: argparse.Namespace) -> int:
     from forgetting_bench import registry
-    from forgetting_bench.experiment.matrix import load_matrix, shipped_matrices
+    from forgetting_bench.experiment.matrix import load_matrix, methods_run_by, shipped_matrices
     from forgetting_bench.testbeds.robotic.sequences import load_sequence, shipped_sequences
+
+    registry.load_entry_points()
+    for failure in registry.failed_entry_points.values():  # said first: what they'd add is absent
+        print(f"{PROG}: warning: {failure}", file=sys.stderr)
 
     if args.what in ("all", "sequences"):
         print("sequences:")
@@ -255,7 +266,13 @@ def _cmd_list(args: argparse.Namespace) -> int:
         print("testbeds and the methods they run:")
         for name, bed in registry.testbeds.items():
             print(f"  {name:14s} {bed.description}")
-            print(f"    methods: {', '.join(m for m in registry.methods if bed.supports(m))}")
+            methods = methods_run_by(name)
+            print(f"    methods: {', '.join(m for m, why in methods.items() if why is None)}")
+            refused = {m: why for m, why in methods.items() if why is not None}
+            if refused:
+                print("    refused with its default parameters (as a matrix of it would be):")
+            for method, why in refused.items():
+                print(f"      {method}: {why}")
         print("agent families (the robotic testbed's agent):")
         for name, family in registry.families.items():
             print(f"  {name:14s} {family.algorithm.__name__}: {family.description}")
@@ -276,20 +293,26 @@ def _cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_out_dir(path: Path) -> None:
-    """``path`` is a directory or can be made one: not a file, nor below one."""
+def _check_out_dir(path: Path, what: str = "output path") -> None:
+    """``path`` is a directory or can be made one, before any work: not a file, nor below one,
+    and the nearest directory of it that exists can be written here. Writing is tried (a
+    temporary directory made there and removed), not read from permission bits, which do not
+    tell a read-only or virtual file system (``/sys``) or root's rights."""
     if path.exists() and not path.is_dir():
+        raise ConfigError(f"{what} {str(path)!r} exists and is not a directory; give a directory")
+    existing = next((p for p in (path, *path.parents) if p.exists()), Path.cwd())
+    if not existing.is_dir():
         raise ConfigError(
-            f"output path {str(path)!r} exists and is not a directory; give a directory"
+            f"{what} {str(path)!r} is below {str(existing)!r}, which is not a directory; give "
+            "a directory"
         )
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ConfigError(
-                    f"output path {str(path)!r} is below {str(parent)!r}, which is not a "
-                    "directory; give a directory"
-                )
-            return
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=f".{PROG}-probe-", dir=existing))
+    except OSError as error:
+        raise ConfigError(
+            f"{what} {str(path)!r} cannot be written here ({error.strerror or error} in "
+            f"{str(existing)!r}); give another"
+        ) from None
 
 
 def _os_error(error: OSError) -> str:
@@ -389,7 +412,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     matrix, preset = load_matrix(args.matrix)
     everything = matrix.cells(preset)
     cells = _select(everything, args.methods, args.seeds)
-    _check_out_dir(args.out)
+    _check_out_dir(args.out, "results directory")
     label = f"{matrix.name}:{preset}"
     held = recorded_matrices(args.out, {c.run_id for c in everything})
     if held and label not in held and not args.add:
@@ -397,12 +420,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
             f"results directory {str(args.out)!r} holds {', '.join(held)}, not {label}; "
             f"add --add to run {label} into it as well, or give another --out"
         )
+    _check_installed({cell.testbed for cell in cells})  # a dry run says what a run would refuse
     if args.dry_run:
         for cell in cells:
             print(f"{_cell_state(RunDirectory(args.out, cell.run_id)):9s}{cell.run_id}")
         print(f"{len(cells)} cells in {label}", file=sys.stderr)
         return 0
-    _check_installed({cell.testbed for cell in cells})
     backend = _backend(args)  # before writing anything: it may refuse (no Ray, no Slurm)
     try:
         args.out.mkdir(parents=True, exist_ok=True)
@@ -454,7 +477,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from forgetting_bench.report.build import build_report
 
-    _check_out_dir(args.out if args.out is not None else args.results / "report")
+    _check_out_dir(
+        args.out if args.out is not None else args.results / "report", "report directory"
+    )
     page = build_report(args.results, args.out)
     print(page)
     return 0
@@ -463,8 +488,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_check(args: argparse.Namespace) -> int:
     from forgetting_bench.testbeds.robotic.check import check_sequence
 
-    if args.noise < 0:
-        raise ConfigError(f"invalid --noise {args.noise}; valid: a number >= 0")
+    if not (args.noise >= 0 and math.isfinite(args.noise)):
+        raise ConfigError(f"invalid --noise {args.noise}; valid: a finite number >= 0")
     result = check_sequence(args.sequence, args.episodes, args.seed, args.noise)
     print(f"{result.sequence}: env checker passed on the stitched env and every stage")
     for message in result.checker_warnings:
@@ -486,11 +511,13 @@ def _cmd_play_data(args: argparse.Namespace) -> int:
     from forgetting_bench.testbeds.robotic.sequences import load_sequence
 
     config = _config_from_args(PlayConfig, args)
+    cache = args.cache if args.cache is not None else cache_dir()
     if args.out is not None:
         if args.out.suffix != ".npz" or args.out.is_dir():
             raise ConfigError(f"invalid --out {str(args.out)!r}; valid: a file name ending in .npz")
-        _check_out_dir(args.out.parent)
-    artefact = play_data(config, args.cache if args.cache is not None else cache_dir())
+        _check_out_dir(args.out.parent, "--out's directory")
+    _check_out_dir(cache, "the artefact cache")
+    artefact = play_data(config, cache)
     summary, stages = artefact.summary, load_sequence(config.sequence).stages
     print(f"play data of {config.sequence} (key {artefact.path.name}): {artefact.file}")
     print(

@@ -9,8 +9,13 @@ do::
         \"\"\"Distance from home to the apple (grid cells).\"\"\"
 
 :func:`field_docs` reads those docstrings (they feed ``--help`` and the docs), and
-:func:`from_mapping` builds a config from a mapping, rejecting unknown keys and wrong types with
-one actionable message. Range checks belong to each config's ``__post_init__``.
+:func:`from_mapping` builds a config from a mapping, rejecting unknown keys, wrong types and
+numbers that are not finite with one actionable message. Every value a user sets (a matrix's
+testbed and method parameters, a command's options) goes through :func:`coerce`, so a float is
+finite unless its parameter is declared otherwise (:func:`nonfinite`): ``inf`` and ``nan``,
+which TOML and ``float()`` read, pass every range check written as a comparison (``nan > 0`` and
+``nan < 0`` are both false) and would otherwise fail minutes later inside torch. Range checks
+belong to each config's ``__post_init__``.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ import dataclasses
 import functools
 import inspect
 import itertools
+import math
+import re
 import textwrap
 import tomllib
 import types
@@ -53,8 +60,33 @@ def field_docs(cls: type) -> dict[str, str]:
     return {f.name: docs.get(f.name, "") for f in dataclasses.fields(cls)}
 
 
-def coerce(name: str, value: Any, annotation: Any) -> Any:
-    """Check ``value`` against a field's type; ints are accepted where floats are expected."""
+NONFINITE = "forgetting_bench.nonfinite"
+"""The metadata key of a dataclass field that may hold ``inf`` or ``nan`` (:func:`nonfinite`)."""
+
+
+def nonfinite(default: float) -> Any:
+    """A float field that may be ``inf`` or ``nan`` (every other float a user sets must be
+    finite): ``limit: float = nonfinite(math.inf)``."""
+    return dataclasses.field(default=default, metadata={NONFINITE: True})
+
+
+def allows_nonfinite(cls: type) -> frozenset[str]:
+    """The fields of dataclass ``cls`` declared with :func:`nonfinite`."""
+    return frozenset(f.name for f in dataclasses.fields(cls) if f.metadata.get(NONFINITE))
+
+
+def coerce(name: str, value: Any, annotation: Any, *, finite: bool = True) -> Any:
+    """Check ``value`` against a field's type; ints are accepted where floats are expected, and
+    a float (or a tuple's) must be finite unless ``finite`` is false. ``name`` is the parameter as
+    the user wrote it, for the message."""
+    coerced = _coerce(name, value, annotation)
+    items = coerced if isinstance(coerced, tuple) else (coerced,)
+    if finite and any(isinstance(v, float) and not math.isfinite(v) for v in items):
+        raise ConfigError(f"invalid value {value!r} for {name!r}; valid: a finite number")
+    return coerced
+
+
+def _coerce(name: str, value: Any, annotation: Any) -> Any:
     origin = typing.get_origin(annotation)
     if origin is typing.Literal:
         choices = typing.get_args(annotation)
@@ -66,7 +98,7 @@ def coerce(name: str, value: Any, annotation: Any) -> Any:
     if origin in (typing.Union, types.UnionType):
         for arg in typing.get_args(annotation):
             try:
-                return coerce(name, value, arg)
+                return _coerce(name, value, arg)
             except ConfigError:
                 continue
         raise ConfigError(f"invalid value {value!r} for {name!r}; expected {annotation}")
@@ -74,7 +106,7 @@ def coerce(name: str, value: Any, annotation: Any) -> Any:
         (item,) = {a for a in typing.get_args(annotation) if a is not Ellipsis}
         if not isinstance(value, list | tuple):
             raise ConfigError(f"invalid value {value!r} for {name!r}; expected a list")
-        return tuple(coerce(name, v, item) for v in value)
+        return tuple(_coerce(name, v, item) for v in value)
     if annotation is type(None):
         if value is not None:
             raise ConfigError(f"invalid value {value!r} for {name!r}; expected none")
@@ -88,18 +120,42 @@ def coerce(name: str, value: Any, annotation: Any) -> Any:
     return value
 
 
-def from_mapping(cls: type[C], values: Mapping[str, Any], what: str = "option") -> C:
-    """Build dataclass ``cls`` from ``values``, validating names and types.
+def from_mapping(
+    cls: type[C],
+    values: Mapping[str, Any],
+    what: str = "option",
+    written: Mapping[str, str] | None = None,
+) -> C:
+    """Build dataclass ``cls`` from ``values``, validating names, types and finiteness
+    (:func:`coerce`), then its ``__post_init__``'s ranges.
 
-    Raises :class:`ConfigError` naming the bad key or value and what would be valid.
+    Raises :class:`ConfigError` naming the bad key or value and what would be valid; ``written``
+    maps a field to the name its value was given under (``params.lr``, ``--lr``), for the
+    message.
     """
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     hints = typing.get_type_hints(cls)
     for key in values:
         if key not in fields:
             raise UnknownNameError(f"{what} for {cls.__name__}", key, list(fields))
-    kwargs = {k: coerce(k, v, hints[k]) for k, v in values.items()}
+    written = written or {}
+    free = allows_nonfinite(cls)
+    kwargs = {
+        k: coerce(written.get(k, k), v, hints[k], finite=k not in free) for k, v in values.items()
+    }
     return cls(**kwargs)
+
+
+def renamed(error: ConfigError, names: Mapping[str, str]) -> ConfigError:
+    """``error`` with each field name of ``names`` (whole words) replaced by the name the user
+    gave it under: a config built from another's fields (pre-training's from a robotic cell's)
+    reports its range errors in the outer config's names."""
+    if not names:
+        return error
+    words = re.compile(
+        r"\b(" + "|".join(map(re.escape, sorted(names, key=len, reverse=True))) + r")\b"
+    )
+    return ConfigError(words.sub(lambda match: names[match.group(1)], str(error)))
 
 
 def to_dict(config: Any) -> dict[str, Any]:

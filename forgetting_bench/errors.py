@@ -18,15 +18,20 @@ class ConfigError(ForgettingBenchError, ValueError):
 class UnknownNameError(ConfigError, KeyError):
     """A name (testbed, method, preset, option, ...) is not one of the known ones."""
 
-    def __init__(self, kind: str, name: str, known: list[str] | tuple[str, ...]) -> None:
-        self.kind, self.name, self.known = kind, name, sorted(known)
-        super().__init__(f"unknown {kind} {name!r}; known: {', '.join(self.known) or '(none)'}")
+    def __init__(
+        self, kind: str, name: str, known: list[str] | tuple[str, ...], note: str = ""
+    ) -> None:
+        """``note``: said after the known names (a plugin that failed to load, which may have
+        been the one to provide ``name``)."""
+        self.kind, self.name, self.known, self.note = kind, name, sorted(known), note
+        known_names = ", ".join(self.known) or "(none)"
+        super().__init__(f"unknown {kind} {name!r}; known: {known_names}{note and '; ' + note}")
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0])
 
     def __reduce__(self) -> tuple:  # picklable, so that it reaches the driver from a worker
-        return (type(self), (self.kind, self.name, self.known))
+        return (type(self), (self.kind, self.name, self.known, self.note))
 
 
 class RunDirectoryError(ForgettingBenchError):

@@ -45,6 +45,8 @@ class Parameter:
     """``int``, ``float``, ``str``, ``bool`` or a ``Literal[...]``."""
     default: Any
     doc: str = ""
+    finite: bool = True
+    """A float must be finite (false: ``inf`` and ``nan`` are values it takes)."""
 
     @property
     def type_name(self) -> str:
@@ -140,18 +142,24 @@ class Method:
         assert len(by_name) == len(found), f"parameter names clash in {self}"
         return by_name
 
-    def configure(self, name: str, values: Mapping[str, Any]) -> MethodConfig:
+    def configure(
+        self, name: str, values: Mapping[str, Any], written: Mapping[str, str] | None = None
+    ) -> MethodConfig:
         """The method with ``values`` for some of its parameters (the others at their
-        defaults), validated as a config is: an unknown name or a wrong type or range is a
-        :class:`ConfigError` naming it and what would be valid."""
+        defaults), validated as a config is: an unknown name, a wrong type, a float that is not
+        finite (unless the parameter allows it) or a value out of range is a
+        :class:`ConfigError` naming it and what would be valid. ``written`` maps a parameter to
+        the name the user gave it under (``params.l2.coef``), for the message."""
         parameters = self.parameters()
         if not isinstance(values, Mapping):
             raise ConfigError(f"params of method {name!r} must be a table, got {values!r}")
         for key in values:
             if key not in parameters:
                 raise UnknownNameError(f"parameter of method {name!r}", key, list(parameters))
+        written = written or {}
         params = {
-            p.name: coerce(p.name, values[p.name], p.annotation) if p.name in values
+            p.name: coerce(written.get(p.name, p.name), values[p.name], p.annotation,
+                           finite=p.finite) if p.name in values
             else p.default
             for p in parameters.values()
         }  # fmt: skip

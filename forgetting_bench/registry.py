@@ -14,6 +14,12 @@ Code from outside the package adds to them in one of two ways (``docs/extending.
 - an entry point in the group :data:`ENTRY_POINT_GROUP` of the user's package, naming such a
   module (or a function, which is called): it is loaded the first time any registry is read.
 
+A plugin that fails (raises while it is imported or called, whatever the exception) is one line
+of bad input naming it and its error (:class:`ConfigError`), never a traceback. A matrix's
+plugin stops the matrix; an entry point's is recorded (:data:`failed_entry_points`) and the
+others load: only what needs a name it would have registered fails, and that error says which
+plugins failed, as ``forgetting-bench list`` does.
+
 A method need not be registered to be named: every registered regulariser is also a method
 (fine-tuning with that regulariser alone, its parameters settable from a matrix), see
 :func:`forgetting_bench.methods.method_of_regulariser`.
@@ -94,7 +100,7 @@ class Registry(Generic[T]):
             return self._loaded[name]
         derived = self._derive(name) if self._derive is not None else None
         if derived is None:
-            raise UnknownNameError(self.kind, name, list(self))
+            raise UnknownNameError(self.kind, name, list(self), entry_point_failures())
         return derived
 
     def __contains__(self, name: object) -> bool:
@@ -126,46 +132,73 @@ class Registry(Generic[T]):
 
 _entry_points_loaded = False
 
+failed_entry_points: dict[str, str] = {}
+"""The plugins of :data:`ENTRY_POINT_GROUP` that failed to load: the entry point's name -> the
+line saying so (naming it and what it raised)."""
+
 
 def load_entry_points() -> None:
-    """Load the plugins of :data:`ENTRY_POINT_GROUP` (once per process)."""
+    """Load the plugins of :data:`ENTRY_POINT_GROUP` (once per process); one that fails is
+    recorded in :data:`failed_entry_points`, and the others still load."""
     global _entry_points_loaded
     if _entry_points_loaded:
         return
     _entry_points_loaded = True  # first: a plugin registering things reads the registries
     for entry in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-        what = f"entry point {entry.name!r} ({entry.value}) of group {ENTRY_POINT_GROUP!r}"
+        what = f"entry-point plugin {entry.name!r} ({entry.value})"
         try:
-            loaded = entry.load()
-        except (ImportError, AttributeError) as error:
-            raise ConfigError(f"cannot import the plugin of {what}: {error}") from None
-        _call(loaded, what)
+            _load(what, entry.load, entry.module)
+        except ConfigError as error:
+            failed_entry_points[entry.name] = str(error)
+
+
+def entry_point_failures() -> str:
+    """What a message adds when a name is unknown: the entry-point plugins that failed to load
+    (one of which may have been the one to provide it); '' if none did."""
+    if not failed_entry_points:
+        return ""
+    return f"plugins that failed to load: {'; '.join(failed_entry_points.values())}"
 
 
 def load_plugins(modules: Iterable[str]) -> None:
     """Import each plugin module (``my_package.bench``, or ``module:function``, which is then
-    called): what a matrix's ``plugins`` names. :class:`ConfigError` if one cannot be
-    imported."""
+    called): what a matrix's ``plugins`` names. :class:`ConfigError`, naming the plugin and
+    the error, if one cannot be imported or raises anything while imported or called."""
     load_entry_points()
     for path in modules:
-        try:
-            loaded = import_object(path)
-        except ImportError as error:
+        _load(f"plugin {path!r}", lambda path=path: import_object(path), path.partition(":")[0])
+
+
+def _load(what: str, load: Callable[[], Any], module: str) -> None:
+    """Load the plugin ``what`` (``load()`` imports ``module`` and returns the plugin) and, if it
+    is a function, call it; whatever it raises becomes one :class:`ConfigError` naming it."""
+    try:
+        loaded = load()
+    except ModuleNotFoundError as error:
+        if error.name is not None and (module + ".").startswith(error.name + "."):
             raise ConfigError(
-                f"cannot import plugin {path!r}: {error}; a plugin is an importable module "
-                "(on sys.path or PYTHONPATH), optionally :function"
+                f"cannot import {what}: {error}; a plugin is an importable module (on sys.path "
+                "or PYTHONPATH), optionally :function"
             ) from None
-        except AttributeError as error:
-            raise ConfigError(f"plugin {path!r}: {error}") from None
-        _call(loaded, f"plugin {path!r}")
-
-
-def _call(loaded: Any, what: str) -> None:
-    """A plugin is a module (importing it registered its things) or a function to call."""
+        raise ConfigError(f"{what} failed to load: {_one_line(error)}") from None
+    except Exception as error:  # any: a broken plugin is bad input, not a crash of the command
+        raise ConfigError(f"{what} failed to load: {_one_line(error)}") from None
     if callable(loaded) and not isinstance(loaded, type):
-        loaded()
+        try:
+            loaded()
+        except Exception as error:
+            raise ConfigError(f"{what} failed when called: {_one_line(error)}") from None
     elif not hasattr(loaded, "__file__") and not hasattr(loaded, "__path__"):
         raise ConfigError(f"{what} is neither a module nor a function: {loaded!r}")
+
+
+def _one_line(error: BaseException) -> str:
+    """``error`` as one line: its type (unless it is one of ours, whose message says it all)
+    and its message, whitespace collapsed."""
+    message = " ".join(str(error).split())
+    if isinstance(error, ConfigError):
+        return message
+    return f"{type(error).__name__}: {message}" if message else type(error).__name__
 
 
 def _regulariser_names() -> list[str]:

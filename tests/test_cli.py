@@ -132,7 +132,7 @@ def test_apple_json_summarises_phases_and_forgetting(capsys: pytest.CaptureFixtu
             ["check", "mian"],
             "unknown sequence 'mian'; known: alt, drawer-close-push-wall, drawer-pick",
         ),
-        (["check", "main", "--noise", "-1"], "invalid --noise -1.0; valid: a number >= 0"),
+        (["check", "main", "--noise", "-1"], "invalid --noise -1.0; valid: a finite number >= 0"),
         (["check", "main", "--episodes", "0"], "must be >= 1, got 0"),
     ],
 )
@@ -171,13 +171,14 @@ def test_bad_cell_in_a_matrix_file_names_the_experiment(
 def test_a_testbed_whose_extra_is_missing_is_refused_before_anything_is_written(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    """Without NLE the NetHack matrix is still read and listed, but not run."""
-    code, out, _ = run(capsys, "run", "nethack", "--out", str(tmp_path / "out"), "--dry-run")
-    assert code == 0 and "todo" in out
-    code, _, err = run(capsys, "run", "nethack", "--out", str(tmp_path / "out"))
-    assert code == 2 and len(err.strip().splitlines()) == 1
-    assert "testbed 'nethack' needs 'nle', which is not installed here" in err
-    assert "pip install -e '.[nethack]'" in err and not (tmp_path / "out").exists()
+    """Without NLE the NetHack matrix is still read (`list presets` lists it), but not run, and
+    a dry run says so, as it says whatever a run would refuse."""
+    assert load_matrix("nethack")[0].cells()
+    for dry_run in (["--dry-run"], []):
+        code, _, err = run(capsys, "run", "nethack", "--out", str(tmp_path / "out"), *dry_run)
+        assert code == 2 and len(err.strip().splitlines()) == 1
+        assert "testbed 'nethack' needs 'nle', which is not installed here" in err
+        assert "pip install -e '.[nethack]'" in err and not (tmp_path / "out").exists()
 
 
 def test_dry_run_lists_cells_and_writes_nothing(

@@ -230,7 +230,10 @@ def test_a_matrix_runs_a_plugin_testbed_and_records_the_plugin(tmp_path: Path) -
     ("plugin", "message"),
     [
         ("fb_no_such_plugin", "cannot import plugin 'fb_no_such_plugin': No module named"),
-        ("fb_example_plugin:nothing", "plugin 'fb_example_plugin:nothing': module"),
+        (
+            "fb_example_plugin:nothing",
+            "plugin 'fb_example_plugin:nothing' failed to load: AttributeError: module",
+        ),
     ],
 )
 def test_a_plugin_that_cannot_be_imported_is_one_line_of_bad_input(

@@ -78,7 +78,7 @@ class Cell:
         plugins = tuple(data.get("plugins", ()))
         registry.load_plugins(plugins)
         bed = registry.testbeds[data["testbed"]]
-        method = _method(bed, data["method"])
+        method = _method(data["testbed"], data["method"])
         configured = method.configure(data["method"], data.get("method_params", {}))
         return cls(
             data["testbed"],
@@ -109,12 +109,38 @@ class Cell:
         return f"{self.testbed}-{self.method}{slug}-s{self.seed}-{digest[:10]}".replace("/", "_")
 
 
-def _method(bed: Any, name: str) -> Any:
-    """The registered method ``name``, if testbed ``bed`` runs it."""
+def _method(testbed: str, name: str) -> Any:
+    """The registered method ``name``, if testbed ``testbed`` runs it."""
     method = registry.methods[name]
+    bed = registry.testbeds[testbed]
     if not bed.supports(name):
-        raise UnknownNameError("method", name, list(bed.methods))
+        runs = [m for m in registry.methods if bed.supports(m)]
+        raise ConfigError(
+            f"testbed {testbed!r} does not run method {name!r}; its methods: {', '.join(runs)}"
+        )
     return method
+
+
+def methods_run_by(testbed: str) -> dict[str, str | None]:
+    """Every method testbed ``testbed`` runs -> None if it runs it with its default parameters
+    and the method's, else the line saying why not (what reading a matrix of it would say: a
+    method that needs other parameters, or one the testbed cannot run at all)."""
+    bed = registry.testbeds[testbed]
+    try:
+        config = bed.config()
+    except (ConfigError, TypeError):  # a parameter without a default: no defaults to try
+        config = None
+    found: dict[str, str | None] = {}
+    for name in registry.methods:
+        if not bed.supports(name):
+            continue
+        found[name] = None
+        if config is not None and bed.check is not None:
+            try:
+                bed.check(config, registry.methods[name].configure(name, {}))
+            except ConfigError as error:
+                found[name] = str(error)
+    return found
 
 
 @dataclass(frozen=True)
@@ -164,12 +190,19 @@ class Matrix:
             ) from None
 
     def cells(self, preset: str | None = None) -> list[Cell]:
-        """Expand into cells (deduplicated by run id, in matrix order)."""
+        """Expand into cells (deduplicated by run id, in matrix order). A bad value is a
+        :class:`ConfigError` naming the matrix, the experiment and the key as the file wrote it
+        (``params.l2.coef``, ``grid.lr``, ``presets.smoke.params.robotic.steps``)."""
         chosen = self.preset(preset)
+        preset_key = f"presets.{self.default_preset if preset is None else preset}.params"
         cells: dict[str, Cell] = {}
         for exp in self.experiments:
             bed = registry.testbeds[exp.testbed]
             overrides, method_overrides = _split(chosen.params.get(exp.testbed, {}))
+            written = _written(
+                {**exp.params, **overrides}, "", exp.grid, overrides,
+                f"{preset_key}.{exp.testbed}.",
+            )  # fmt: skip
             clash = sorted(set(overrides) & set(exp.grid))
             clash += sorted(
                 f"{m}.{k}" for m, table in method_overrides.items()
@@ -183,15 +216,22 @@ class Matrix:
             where = f"matrix {self.name!r}, experiment {exp.name!r}"
             for params in _product({**exp.params, **overrides}, exp.grid):
                 try:
-                    config = from_mapping(bed.config, params)
+                    config = from_mapping(bed.config, params, written=written)
                 except ConfigError as error:
                     raise ConfigError(f"{where}: {error}") from None
                 for method in exp.methods:
                     fixed = {**exp.method_params.get(method, {}),
                              **method_overrides.get(method, {})}  # fmt: skip
-                    for values in _product(fixed, exp.method_grid.get(method, {})):
+                    grid = exp.method_grid.get(method, {})
+                    method_written = _written(
+                        fixed, f"{method}.", grid, method_overrides.get(method, {}),
+                        f"{preset_key}.{exp.testbed}.{method}.",
+                    )  # fmt: skip
+                    for values in _product(fixed, grid):
                         try:
-                            configured = registry.methods[method].configure(method, values)
+                            configured = registry.methods[method].configure(
+                                method, values, method_written
+                            )
                             if bed.check is not None:
                                 bed.check(config, configured)
                         except ConfigError as error:
@@ -201,6 +241,24 @@ class Matrix:
                                         self.plugins)  # fmt: skip
                             cells.setdefault(cell.run_id, cell)
         return list(cells.values())
+
+
+def _written(
+    fixed: Mapping[str, Any],
+    prefix: str,
+    grid: Mapping[str, Any],
+    overrides: Mapping[str, Any],
+    override_prefix: str,
+) -> dict[str, str]:
+    """Each key of a cell's parameters (``fixed`` and ``grid``'s) -> where the matrix file wrote
+    it: a preset's override, the experiment's grid or its params (``prefix``: the method's
+    table)."""
+    return {
+        key: f"{override_prefix}{key}" if key in overrides
+        else f"grid.{prefix}{key}" if key in grid
+        else f"params.{prefix}{key}"
+        for key in [*fixed, *grid]
+    }  # fmt: skip
 
 
 def _product(fixed: Mapping[str, Any], grid: Mapping[str, tuple[Any, ...]]) -> list[dict]:
@@ -290,7 +348,10 @@ def _experiment(raw: Any, index: int, matrix: str) -> Experiment:
     if not isinstance(methods, list) or not methods:
         raise ConfigError(f"{where}: methods must be a non-empty list, got {methods!r}")
     for method in methods:
-        _method(bed, method)
+        try:
+            _method(raw["testbed"], method)
+        except ConfigError as error:
+            raise ConfigError(f"{where}: {error}") from None
     methods = tuple(methods)
     params, method_params = _check_params(raw["testbed"], raw.get("params", {}), methods, where)
     grid, method_grid = _check_params(raw["testbed"], raw.get("grid", {}), methods, where)
@@ -324,7 +385,11 @@ def _preset(raw: Any, name: str, matrix: str) -> Preset:
     for bed_name, table in params.items():
         _, method_tables = _check_params(bed_name, table, tuple(registry.methods), where)
         for method, values in method_tables.items():
-            registry.methods[method].configure(method, values)  # a typo fails here, not later
+            written = {k: f"presets.{name}.params.{bed_name}.{method}.{k}" for k in values}
+            try:  # a typo fails here, not later
+                registry.methods[method].configure(method, values, written)
+            except ConfigError as error:
+                raise ConfigError(f"matrix {matrix!r}: {error}") from None
     return Preset(
         description=str(raw.get("description", "")),
         seeds=_seeds(raw["seeds"], where) if "seeds" in raw else None,

@@ -52,7 +52,15 @@ class Nesting:
     high: tuple[float, ...]
 
     def __post_init__(self) -> None:
-        if not self.bins or len({len(b) for b in self.bins}) != 1:
+        if not self.bins:
+            raise ConfigError("a nesting needs at least one axis")
+        if not all(self.bins):
+            shown = list(self.bins[0]) if len(set(self.bins)) == 1 else list(map(list, self.bins))
+            raise ConfigError(
+                f"bins {shown}: every axis needs at least one level; valid: nested counts of "
+                "points >= 2 (e.g. 2, 3, 5, 9)"
+            )
+        if len({len(b) for b in self.bins}) != 1:
             raise ConfigError(f"bins {self.bins}: every axis needs the same number of levels")
         if not len(self.low) == len(self.high) == len(self.bins):
             raise ConfigError("a nesting needs one low and one high per axis")

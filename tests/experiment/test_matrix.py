@@ -86,7 +86,10 @@ params.apple = { finetune_episodes = 100 }
             "unknown testbed 'aple'; known: apple, babyai, gas, mdp, minigrid, montezuma, nethack, "
             "robotic",
         ),
-        (BASE.replace('"scratch"', '"ewc"'), "unknown method 'ewc'; known: finetune, scratch"),
+        (
+            BASE.replace('"scratch"', '"ewc"'),
+            "testbed 'apple' does not run method 'ewc'; its methods: finetune, scratch",
+        ),
         (
             BASE.replace("params.M", "params.MM"),
             "unknown key in params of matrix 'm', experiment 'a'",
@@ -101,7 +104,7 @@ params.apple = { finetune_episodes = 100 }
         (BASE.replace("grid.c = [0.3, 3.0]", "grid.c = []"), "grid.c must be a non-empty list"),
         (
             BASE.replace("params.M = 10", 'params.M = "ten"'),
-            "invalid value 'ten' for 'M'; expected int",
+            "invalid value 'ten' for 'params.M'; expected int",
         ),
         (
             BASE + "[presets.p]\nparams.apple = { c = 1.0 }\n",

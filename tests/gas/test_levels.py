@@ -71,10 +71,12 @@ def test_grid_pools_each_axis() -> None:
     assert grid.size(0) == 9 and grid.finest == 81
 
 
-@pytest.mark.parametrize("bins", [(3, 4), (3, 2), (1, 2), (2, 3, 4)])
+@pytest.mark.parametrize("bins", [(3, 4), (3, 2), (1, 2), (2, 3, 4), ()])
 def test_not_nested_is_refused(bins: tuple[int, ...]) -> None:
     with pytest.raises(ConfigError, match="bins"):
         Nesting.points(bins)
+    with pytest.raises(ConfigError, match="bins"):
+        Levels.box(spaces.Box(-1, 1, (2,)), bins)
 
 
 def test_levels_of_a_box() -> None:

@@ -314,7 +314,8 @@ def test_the_evaluation_s_actions_are_the_run_seed_s_and_the_step_s(
 def test_a_cell_s_pretraining_is_checked_when_its_config_is_made() -> None:
     """A pre-training the cell could not make is refused when the matrix is read, not in a
     worker: here more labelled episodes than there are episodes."""
-    with pytest.raises(ConfigError, match=r"invalid labelled_episodes=100; valid: 2 \.\. "):
+    bad = r"invalid pretrain_labelled_episodes=100; valid: 2 \.\. pretrain_episodes - 1 = "
+    with pytest.raises(ConfigError, match=bad):
         RoboticConfig(**{**TINY, "pretrain": "vpt", "pretrain_labelled_episodes": 100})
     assert RoboticConfig(**{**TINY, "pretrain_labelled_episodes": 100}).pretrain == "bc"
 

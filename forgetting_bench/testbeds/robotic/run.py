@@ -57,7 +57,8 @@ from forgetting_bench.agents.families import AgentFamily
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
 from forgetting_bench.agents.sb3_logging import make_logger
 from forgetting_bench.agents.seed_batched_sac import SeedBatchedSAC
-from forgetting_bench.config import require, require_choices, require_positive
+from forgetting_bench.config import renamed, require, require_choices, require_positive
+from forgetting_bench.errors import ConfigError
 from forgetting_bench.methods import MethodConfig
 from forgetting_bench.metrics.cka import linear_cka
 from forgetting_bench.metrics.forgetting import forgetting
@@ -187,22 +188,34 @@ class RoboticConfig:
         require(
             self.learning_starts >= 0 and self.pretrain_sac_steps >= 0, "step counts must be >= 0"
         )
-        self.pretrain_config(seed=0)  # its own checks, when the matrix is read
+        try:  # its own checks, when the matrix is read, naming the fields as a matrix does
+            self.pretrain_config(seed=0)
+        except ConfigError as error:
+            raise renamed(error, PRETRAIN_NAMES) from None
 
     def pretrain_config(self, seed: int) -> PretrainConfig:
         return PretrainConfig(
-            sequence=self.sequence, agent=self.agent, method=self.pretrain, width=self.width,
-            depth=self.depth,
-            expert_episodes=self.pretrain_episodes, bc_epochs=self.pretrain_epochs,
-            sac_steps=self.pretrain_sac_steps, eval_every=self.pretrain_eval_every,
-            critic_episodes=self.pretrain_episodes,
-            critic_epochs=self.pretrain_critic_epochs,
-            labelled_episodes=self.pretrain_labelled_episodes,
-            idm_window=self.pretrain_idm_window,
-            retained_transitions=self.pretrain_retained_transitions,
-            ent_coef_per_stage=self.ent_coef_per_stage,
-            target_entropy=self.pretrain_target_entropy, seed=seed,
-        )  # fmt: skip
+            **{field: getattr(self, mine) for field, mine in PRETRAIN_FIELDS.items()}, seed=seed
+        )
+
+
+PRETRAIN_FIELDS = {
+    "sequence": "sequence", "agent": "agent", "method": "pretrain", "width": "width",
+    "depth": "depth", "expert_episodes": "pretrain_episodes", "bc_epochs": "pretrain_epochs",
+    "sac_steps": "pretrain_sac_steps", "eval_every": "pretrain_eval_every",
+    "critic_episodes": "pretrain_episodes", "critic_epochs": "pretrain_critic_epochs",
+    "labelled_episodes": "pretrain_labelled_episodes", "idm_window": "pretrain_idm_window",
+    "retained_transitions": "pretrain_retained_transitions",
+    "ent_coef_per_stage": "ent_coef_per_stage", "target_entropy": "pretrain_target_entropy",
+}  # fmt: skip
+"""Each field of the cell's :class:`~.pretrained.PretrainConfig` that it sets -> the field of
+:class:`RoboticConfig` (the matrix key) it is set from."""
+
+PRETRAIN_NAMES = {
+    field: mine for field, mine in PRETRAIN_FIELDS.items() if field not in (mine, "method")
+}
+"""What pre-training's errors are renamed by (:func:`~forgetting_bench.config.renamed`): the
+fields a matrix names otherwise, but ``method``, which its message calls ``pretrain method``."""
 
 
 def resolved(config: RoboticConfig) -> dict:
