@@ -53,18 +53,21 @@ def load_training_state(
     cls: type[BaseAlgorithm],
     directory: Path,
     env: Any,
-    regularisers: Sequence[Regulariser] = (),
+    regularisers: Sequence[Regulariser] | None = None,
     **kwargs: Any,
 ) -> BaseAlgorithm:
     """The agent saved by :func:`save_training_state`, with its buffer and generators restored.
 
-    ``regularisers`` are built again by the caller (they are configuration) and receive their
-    saved state (``kwargs`` go to ``cls.load``, e.g. ``strict``). A missing file raises
+    ``regularisers``: None (default) for those it was saved with, built again from the zip, or
+    the caller's, which receive their saved state (``kwargs`` go to ``cls.load``, e.g.
+    ``strict``: :mod:`forgetting_bench.agents.regularised`). A missing file raises
     :class:`~forgetting_bench.errors.CheckpointNotFoundError` (a ``FileNotFoundError``), a
     corrupt or mismatched one :class:`~forgetting_bench.errors.CheckpointError` (a
     ``ValueError``).
     """
-    model = cls.load(directory / MODEL, env=env, regularisers=list(regularisers), **kwargs)
+    if regularisers is not None:
+        kwargs["regularisers"] = list(regularisers)
+    model = cls.load(directory / MODEL, env=env, **kwargs)
     try:
         if isinstance(model, OffPolicyAlgorithm):
             model.load_replay_buffer(directory / BUFFER)

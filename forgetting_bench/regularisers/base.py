@@ -22,14 +22,17 @@ Loading is strict by default, as torch's ``Module.load_state_dict``: missing or 
 raise :class:`~forgetting_bench.errors.IncompatibleStateError` naming them. What depends on the
 network (which parameters L2/EWC anchor, the prior's weights) is checked by ``verify(network)``,
 which ``penalty`` runs on its first call after a strict load and agents run right after loading.
+The base class records the arguments each was built with (``arguments``), so that a saved agent
+builds its regularisers again from the registry (:mod:`forgetting_bench.agents.regularised`).
 """
 
 from __future__ import annotations
 
+import inspect
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
-from typing import Literal, TypeVar
+from typing import Any, Literal, Self, TypeVar
 
 import torch
 from torch import nn
@@ -63,6 +66,26 @@ class Regulariser(ABC):
     summary: str = ""
     """One line saying what it retains, for ``forgetting-bench list`` (the method of fine-tuning
     with it alone is described so)."""
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Self:
+        # What it was built with, recorded by the base class so that every subclass (a plugin's
+        # too) can be built again from a saved agent with no convention to follow (scikit-learn's
+        # get_params reads the same from attributes named as the arguments).
+        self = super().__new__(cls)
+        try:
+            bound = inspect.signature(cls.__init__).bind(self, *args, **kwargs)
+        except TypeError:  # __init__ raises it again, in its own words
+            self._arguments = {}
+        else:
+            bound.apply_defaults()
+            self._arguments = dict(list(bound.arguments.items())[1:])
+        return self
+
+    @property
+    def arguments(self) -> dict[str, Any]:
+        """The arguments of ``__init__`` it was built with, by name, defaults included:
+        ``type(self)(**self.arguments)`` is a fresh one like it (not started)."""
+        return dict(self._arguments)
 
     def __init__(self, coef: float, target: Literal["actor", "critic"] = "actor") -> None:
         if coef < 0:
