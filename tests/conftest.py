@@ -8,7 +8,7 @@ from __future__ import annotations
 import forgetting_bench  # noqa: F401
 
 # isort: split
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import gymnasium as gym
@@ -92,15 +92,16 @@ def toy_stitched() -> StitchedEnv:
     return StitchedEnv([Counter(3), Counter(4), Counter(2)])
 
 
-@pytest.fixture
-def discrete_cache(
-    tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
-) -> Path:
-    """One artefact cache for the session's discrete-testbed tests (MiniGrid, BabyAI,
-    Montezuma: keys are per testbed)."""
-    path = tmp_path_factory.getbasetemp() / "discrete-cache"
-    monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(path))
-    return path
+@pytest.fixture(scope="session", autouse=True)
+def session_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """One artefact cache for the whole session, in its temporary directory (never the user's
+    ``~/.cache``): what one test pre-trains, every later test and the subprocesses they start
+    (which inherit ``$FORGETTING_BENCH_CACHE``) reuse, since keys are per configuration. A test
+    about the cache itself sets its own."""
+    path = tmp_path_factory.getbasetemp() / "cache"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("FORGETTING_BENCH_CACHE", str(path))
+        yield path
 
 
 @pytest.fixture

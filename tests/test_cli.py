@@ -222,6 +222,7 @@ def test_check_runs_the_env_checker_and_the_expert(capsys: pytest.CaptureFixture
     assert "steps/s" in out
 
 
+@pytest.mark.slow
 def test_a_ptgm_smoke_cell_runs_from_its_matrix_and_is_reported(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -248,6 +249,7 @@ def _tensorboard_steps(cell: Path) -> dict[str, list[int]]:
     return {tag: [event.step for event in log.Scalars(tag)] for tag in log.Tags()["scalars"]}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("matrix", ["vpt", "vpt-ppo"])
 def test_a_vpt_smoke_cell_runs_from_its_matrix_and_is_reported(
     matrix: str,
@@ -278,6 +280,7 @@ def test_a_vpt_smoke_cell_runs_from_its_matrix_and_is_reported(
     assert code == 0 and "| vpt-kl-last" in (tmp_path / "report" / "report.md").read_text()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("matrix", "part"), [("minigrid", "room"), ("babyai", "stage"), ("montezuma", "part")]
 )

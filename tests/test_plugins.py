@@ -66,15 +66,11 @@ def cli(*args: str, env: Mapping[str, str], timeout: float = 120) -> subprocess.
     )  # fmt: skip
 
 
-def environment(tmp_path: Path, *python_path: Path) -> dict[str, str]:
-    """This environment with ``python_path`` in front of ``PYTHONPATH`` and the pre-training
-    cache under ``tmp_path``."""
+def environment(*python_path: Path) -> dict[str, str]:
+    """This environment (with the session's pre-training cache) with ``python_path`` in front of
+    ``PYTHONPATH``."""
     paths = [*map(str, python_path), *filter(None, [os.environ.get("PYTHONPATH")])]
-    return {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join(paths),
-        "FORGETTING_BENCH_CACHE": str(tmp_path / "cache"),
-    }
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
 
 
 def toml_table(values: Mapping[str, Any]) -> str:
@@ -202,7 +198,7 @@ def test_a_matrix_runs_a_plugin_testbed_and_records_the_plugin(tmp_path: Path) -
     )  # fmt: skip
     out = tmp_path / "out"
     done = cli("run", str(matrix), "--out", str(out), "--no-progress",
-               env=environment(tmp_path, PLUGINS))  # fmt: skip
+               env=environment(PLUGINS))  # fmt: skip
     assert done.returncode == 0, done.stderr
     ran = cells(out)
     assert set(ran) == {"finetune", "scratch", "l1", "l2"}
@@ -219,7 +215,7 @@ def test_a_matrix_runs_a_plugin_testbed_and_records_the_plugin(tmp_path: Path) -
     assert ran["finetune"]["metrics"]["pretrained_loss"].iloc[0] == 0.0
     assert ran["scratch"]["metrics"]["pretrained_loss"].iloc[0] > 0.0  # not from θ_pre
     # The report imports the plugins its cells recorded, so the testbed's section is there.
-    done = cli("report", str(out), env=environment(tmp_path, PLUGINS))
+    done = cli("report", str(out), env=environment(PLUGINS))
     assert done.returncode == 0, done.stderr
     page = (out / "report" / "report.md").read_text()
     assert "## Quadratic (an example plugin)" in page and "no report section" not in page
@@ -241,7 +237,7 @@ def test_a_plugin_that_cannot_be_imported_is_one_line_of_bad_input(
 ) -> None:
     matrix = write_matrix(tmp_path / "m.toml", "mdp", ["finetune"], {}, plugins=[plugin])
     out = tmp_path / "out"
-    done = cli("run", str(matrix), "--out", str(out), env=environment(tmp_path, PLUGINS))
+    done = cli("run", str(matrix), "--out", str(out), env=environment(PLUGINS))
     assert done.returncode == 2
     assert done.stderr.startswith(f"forgetting-bench: error: {message}")
     assert done.stderr.count("\n") == 1 and not out.exists()
@@ -256,7 +252,7 @@ def test_a_plugin_regulariser_runs_as_a_method_on_the_robotic_testbed(tmp_path: 
     )
     out = tmp_path / "out"
     done = cli("run", str(matrix), "--out", str(out), "--no-progress",
-               env=environment(tmp_path, PLUGINS), timeout=600)  # fmt: skip
+               env=environment(PLUGINS), timeout=600)  # fmt: skip
     assert done.returncode == 0, done.stderr
     (cell_dir,) = (out / "cells").glob("[!.]*")
     cell = cells(out)["l1"]
@@ -284,7 +280,7 @@ def installed(tmp_path: Path) -> dict[str, str]:
     (info / "entry_points.txt").write_text(
         f"[{registry.ENTRY_POINT_GROUP}]\nexample = fb_example_plugin\n"
     )
-    return environment(tmp_path, site, PLUGINS)
+    return environment(site, PLUGINS)
 
 
 def listed_methods(line: str) -> set[str]:
@@ -361,7 +357,7 @@ def test_a_docs_matrix_is_valid(tmp_path: Path, index: int) -> None:
     matrix = tmp_path / f"extending-{index + 1}.toml"
     matrix.write_text(MATRICES[index])
     done = cli("run", str(matrix), "--out", str(tmp_path / "out"), "--dry-run",
-               env=environment(tmp_path, PLUGINS))  # fmt: skip
+               env=environment(PLUGINS))  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() and all(
         line.startswith("todo") for line in done.stdout.splitlines()

@@ -55,7 +55,7 @@ def _checkpoint_steps(out: Path) -> list[int]:
 def test_a_killed_run_resumes_from_its_checkpoint_and_equals_an_uninterrupted_one(
     tmp_path: Path, agent: str, method: str
 ) -> None:
-    env = {**os.environ, "FORGETTING_BENCH_CACHE": str(tmp_path / "cache")}
+    env = dict(os.environ)  # the session's pre-training cache
     params = {**PARAMS, **(PPO if agent == "ppo" else {})}
     matrix = _matrix(tmp_path / "m.toml", params, method)
     reference = tmp_path / "reference"

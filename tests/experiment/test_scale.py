@@ -3,6 +3,7 @@ two of the smoke matrix's cells, one of them failing, and a rerun completes it."
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from forgetting_bench.config import to_dict
 from forgetting_bench.experiment.matrix import load_matrix
 from forgetting_bench.runs.rundir import CELLS, RunDirectory
 
@@ -31,7 +33,7 @@ def _run(out: Path, *options: str, env: dict) -> subprocess.CompletedProcess:
 def test_the_smoke_matrix_completes_failure_isolated_and_resumes(
     tmp_path: Path, options: tuple[str, ...]
 ) -> None:
-    env = {**os.environ, "FORGETTING_BENCH_CACHE": str(tmp_path / "cache")}
+    env = dict(os.environ)  # the session's pre-training cache
     out = tmp_path / "out"
     # A real failure: the cell's directory cannot be created because a file is in the way.
     (out / CELLS).mkdir(parents=True)
@@ -64,15 +66,14 @@ def test_slurm_without_sbatch_is_one_line_and_writes_nothing(tmp_path: Path) -> 
 def test_ray_runs_a_batch_of_seeds_into_their_own_run_directories(tmp_path: Path) -> None:
     """``--seed-batch 2`` on a local Ray cluster: the two seeds of a setting are one task, and
     each writes its own complete run directory."""
+    params = {**to_dict(SMOKE[0].config), "steps": 200, "eval_every": 100}  # seed 0's π_pre
+    inline = ", ".join(f"{k} = {json.dumps(v)}" for k, v in params.items())
     matrix = tmp_path / "two-seeds.toml"
     matrix.write_text(
-        '[[experiment]]\ntestbed = "robotic"\nmethods = ["finetune"]\nseeds = 2\n'
-        'params = { sequence = "hammer-push-wall", steps = 200, eval_every = 100, '
-        "eval_episodes = 1, width = 16, depth = 1, pretrain_episodes = 2, pretrain_epochs = 2, "
-        "learning_starts = 50, buffer_size = 1000, probe_states = 32, "
-        "pretrain_retained_transitions = 50 }\n"
+        f'[[experiment]]\ntestbed = "robotic"\nmethods = ["finetune"]\nseeds = 2\n'
+        f"params = {{ {inline} }}\n"
     )
-    env = {**os.environ, "FORGETTING_BENCH_CACHE": str(tmp_path / "cache")}
+    env = dict(os.environ)  # the session's pre-training cache
     out = tmp_path / "out"
     argv = [sys.executable, "-m", "forgetting_bench.cli", "run", str(matrix), "--out", str(out),
             "--executor", "ray", "--seed-batch", "2", "--no-progress"]  # fmt: skip

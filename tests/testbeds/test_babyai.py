@@ -28,9 +28,6 @@ TINY = dict(
 )  # fmt: skip
 
 
-pytestmark = pytest.mark.usefixtures("discrete_cache")
-
-
 def _layout(env: UnlockPickupStagesEnv) -> list:
     return [
         (x, y, obj.type, obj.color)

@@ -27,9 +27,6 @@ TINY = dict(
 )  # fmt: skip
 
 
-pytestmark = pytest.mark.usefixtures("discrete_cache")
-
-
 def test_the_env_has_a_gym_id_passes_the_checker_and_keeps_one_layout() -> None:
     env = gym.make(MULTIROOM_ID, start_rooms=(0, 1, 2, 3))
     check_env(env.unwrapped)

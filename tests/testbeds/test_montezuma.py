@@ -23,8 +23,6 @@ from forgetting_bench.testbeds.montezuma.env import (
 )
 from forgetting_bench.testbeds.montezuma.run import MontezumaConfig
 
-pytestmark = pytest.mark.usefixtures("discrete_cache")
-
 TINY = dict(
     n_envs=2, n_steps=64, pretrain_steps=128, steps=256, eval_every=128, eval_episodes=1,
     probe_steps=20, max_steps=100, retained_states=32, probe_states=16, width=16,

@@ -38,8 +38,6 @@ from forgetting_bench.testbeds.nethack.observation import (  # noqa: E402
 )
 from forgetting_bench.testbeds.nethack.run import NetHackConfig  # noqa: E402
 
-pytestmark = pytest.mark.usefixtures("discrete_cache")
-
 TINY = dict(
     n_envs=2, n_steps=32, steps=128, eval_every=64, eval_episodes=1, levels=2, max_steps=300,
     probe_steps=30, clone_games=2, clone_epochs=1, retained_states=64, probe_states=16, width=16,
