@@ -17,7 +17,10 @@ import pytest
 import torch
 
 from forgetting_bench import registry
+from forgetting_bench.experiment.executor import run_cells
+from forgetting_bench.experiment.matrix import load_matrix
 from forgetting_bench.methods import MethodConfig
+from forgetting_bench.runs.rundir import record_matrix
 from forgetting_bench.testbeds.stitched import StitchedEnv
 
 # The test networks are tiny: one thread is as fast, and does not fight a second worker or the
@@ -64,6 +67,20 @@ def tiny_matrix(tmp_path: Path) -> Path:
     path = tmp_path / "tiny.toml"
     path.write_text(TINY_MATRIX)
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_results(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny matrix's results directory, run once for the session (copy it to change it)."""
+    path = tmp_path_factory.mktemp("tiny") / "tiny.toml"
+    path.write_text(TINY_MATRIX)
+    matrix, preset = load_matrix(str(path))
+    cells = matrix.cells(preset)
+    out = path.parent / "results"
+    out.mkdir()
+    record_matrix(out, str(path), preset, [{**c.to_dict(), "run_id": c.run_id} for c in cells])
+    assert not run_cells(cells, out, ["test"], workers=2, progress=False).failed
+    return out
 
 
 class Counter(gym.Env):

@@ -8,25 +8,16 @@ from pathlib import Path
 import pytest
 
 from forgetting_bench.errors import RunDirectoryError
-from forgetting_bench.experiment.executor import run_cells
-from forgetting_bench.experiment.matrix import load_matrix
 from forgetting_bench.report.build import build_report
 from forgetting_bench.report.results import load_results
-from forgetting_bench.runs.rundir import CELLS, COMPLETE, record_matrix
+from forgetting_bench.runs.rundir import CELLS, COMPLETE
 from forgetting_bench.testbeds.apple.report import find_sweeps
 
 
 @pytest.fixture
-def results(tiny_matrix: Path, tmp_path: Path) -> Path:
-    matrix, preset = load_matrix(str(tiny_matrix))
-    cells = matrix.cells(preset)
-    out = tmp_path / "results"
-    out.mkdir()
-    record_matrix(
-        out, str(tiny_matrix), preset, [{**c.to_dict(), "run_id": c.run_id} for c in cells]
-    )
-    assert not run_cells(cells, out, ["test"], workers=2, progress=False).failed
-    return out
+def results(tiny_results: Path, tmp_path: Path) -> Path:
+    """A copy of the tiny matrix's results, each test's own to change."""
+    return Path(shutil.copytree(tiny_results, tmp_path / "results"))
 
 
 def _page_without_date(page: Path) -> list[str]:
