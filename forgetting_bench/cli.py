@@ -306,6 +306,7 @@ def _check_out_dir(path: Path, what: str = "output path") -> None:
             f"{what} {str(path)!r} is below {str(existing)!r}, which is not a directory; give "
             "a directory"
         )
+    before = existing.stat()
     try:
         os.rmdir(tempfile.mkdtemp(prefix=f".{PROG}-probe-", dir=existing))
     except OSError as error:
@@ -313,6 +314,8 @@ def _check_out_dir(path: Path, what: str = "output path") -> None:
             f"{what} {str(path)!r} cannot be written here ({error.strerror or error} in "
             f"{str(existing)!r}); give another"
         ) from None
+    with contextlib.suppress(OSError):  # the probe leaves no trace, not even a newer mtime
+        os.utime(existing, ns=(before.st_atime_ns, before.st_mtime_ns))
 
 
 def _os_error(error: OSError) -> str:
