@@ -193,21 +193,16 @@ class RoboticConfig:
         except ConfigError as error:
             raise renamed(error, PRETRAIN_NAMES) from None
 
-    @property
-    def pretrain_retained_episodes(self) -> int:
-        """The fewest episodes of π_pre played for the retained transitions: pre-training's 50, or
-        as many as π_pre learnt from where that is fewer (a smoke cell's 2; ours)."""
-        return min(PretrainConfig.retained_episodes, self.pretrain_episodes)
-
-    @property
-    def pretrain_eval_episodes(self) -> int:
-        """π_pre's episodes per stage and evaluation in pre-training: its 10, or as many as π_pre
-        learnt from where that is fewer (ours, as :attr:`pretrain_retained_episodes`)."""
-        return min(PretrainConfig.eval_episodes, self.pretrain_episodes)
-
     def pretrain_config(self, seed: int) -> PretrainConfig:
+        """The cell's pre-training. π_pre's episodes played for the retained transitions
+        (pre-training's 50) and for its evaluation (its 10 a stage) are at most the episodes
+        π_pre learnt from: a smoke cell plays 2 (ours)."""
+        few = self.pretrain_episodes
         return PretrainConfig(
-            **{field: getattr(self, mine) for field, mine in PRETRAIN_FIELDS.items()}, seed=seed
+            **{field: getattr(self, mine) for field, mine in PRETRAIN_FIELDS.items()},
+            retained_episodes=min(PretrainConfig.retained_episodes, few),
+            eval_episodes=min(PretrainConfig.eval_episodes, few),
+            seed=seed,
         )
 
 
@@ -215,15 +210,13 @@ PRETRAIN_FIELDS = {
     "sequence": "sequence", "agent": "agent", "method": "pretrain", "width": "width",
     "depth": "depth", "expert_episodes": "pretrain_episodes", "bc_epochs": "pretrain_epochs",
     "sac_steps": "pretrain_sac_steps", "eval_every": "pretrain_eval_every",
-    "eval_episodes": "pretrain_eval_episodes",
     "critic_episodes": "pretrain_episodes", "critic_epochs": "pretrain_critic_epochs",
     "labelled_episodes": "pretrain_labelled_episodes", "idm_window": "pretrain_idm_window",
-    "retained_episodes": "pretrain_retained_episodes",
     "retained_transitions": "pretrain_retained_transitions",
     "ent_coef_per_stage": "ent_coef_per_stage", "target_entropy": "pretrain_target_entropy",
 }  # fmt: skip
 """Each field of the cell's :class:`~.pretrained.PretrainConfig` that it sets -> the field of
-:class:`RoboticConfig` (the matrix key) it is set from, or the property derived from them."""
+:class:`RoboticConfig` (the matrix key) it is set from."""
 
 PRETRAIN_NAMES = {
     field: mine for field, mine in PRETRAIN_FIELDS.items() if field not in (mine, "method")
