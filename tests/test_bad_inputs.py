@@ -21,6 +21,7 @@ from forgetting_bench import registry
 from forgetting_bench.cli import main
 from forgetting_bench.config import coerce, from_mapping, nonfinite
 from forgetting_bench.errors import ConfigError
+from forgetting_bench.experiment.matrix import load_matrix
 from forgetting_bench.methods import Method, Parameter
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -320,8 +321,13 @@ def test_an_output_path_that_cannot_be_written_is_refused_before_the_work(
     importlib.util.find_spec("nle") is not None,
     reason="tests the refusal without NLE: it runs in .venv (dev), where NLE is absent",
 )
-def test_a_dry_run_of_a_testbed_whose_extra_is_missing_is_refused(
+def test_a_testbed_whose_extra_is_missing_is_refused_by_a_run_and_a_dry_run(
     capsys: pytest.CaptureFixture[str], sandbox: Path
 ) -> None:
-    line = refused(capsys, sandbox, "run", "nethack", "--out", "{out}", "--dry-run")
-    assert "testbed 'nethack' needs 'nle', which is not installed here" in line
+    """Without NLE the NetHack matrix is still read (`list presets` lists it), but not run, and
+    a dry run says so, as it says whatever a run would refuse."""
+    assert load_matrix("nethack")[0].cells()
+    for extra in ("--dry-run", "--no-progress"):
+        line = refused(capsys, sandbox, "run", "nethack", "--out", "{out}", extra)
+        assert "testbed 'nethack' needs 'nle', which is not installed here" in line
+        assert "pip install -e '.[nethack]'" in line

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -162,23 +161,6 @@ def test_bad_cell_in_a_matrix_file_names_the_experiment(
     code, _, err = run(capsys, "run", str(matrix), "--out", str(tmp_path / "out"))
     assert code == 2 and "experiment 'neg'" in err and "finetune_episodes" in err
     assert not (tmp_path / "out").exists()
-
-
-@pytest.mark.skipif(
-    importlib.util.find_spec("nle") is not None,
-    reason="tests the refusal without NLE: it runs in .venv (dev), where NLE is absent",
-)
-def test_a_testbed_whose_extra_is_missing_is_refused_before_anything_is_written(
-    capsys: pytest.CaptureFixture[str], tmp_path: Path
-) -> None:
-    """Without NLE the NetHack matrix is still read (`list presets` lists it), but not run, and
-    a dry run says so, as it says whatever a run would refuse."""
-    assert load_matrix("nethack")[0].cells()
-    for dry_run in (["--dry-run"], []):
-        code, _, err = run(capsys, "run", "nethack", "--out", str(tmp_path / "out"), *dry_run)
-        assert code == 2 and len(err.strip().splitlines()) == 1
-        assert "testbed 'nethack' needs 'nle', which is not installed here" in err
-        assert "pip install -e '.[nethack]'" in err and not (tmp_path / "out").exists()
 
 
 def test_dry_run_lists_cells_and_writes_nothing(
