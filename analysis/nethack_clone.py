@@ -5,9 +5,11 @@ matrix of the same settings reuses it) and reads, on each dungeon level's evalua
 of the clone at the fine-tuning cells' evaluation points (the same episodes). Writes
 ``OUT/clone.csv`` and ``OUT/clone.md``.
 
-    python analysis/nethack_clone.py [--seeds 0] [--games 20] [--epochs 10] [--out nethack-clone]
+    python analysis/nethack_clone.py [--seeds 0] [--games 20] [--epochs 10] [--episodes 10]
+                                     [--out nethack-clone]
 
-(``--games``, ``--epochs``: the cloning budget, ``clone_games`` and ``clone_epochs``.)
+(``--games``, ``--epochs``: the cloning budget, ``clone_games`` and ``clone_epochs``;
+``--episodes``: a level's evaluation episodes, ``eval_episodes``.)
 """
 
 from __future__ import annotations
@@ -52,10 +54,14 @@ def main() -> None:
     parser.add_argument("--seeds", default="0")
     parser.add_argument("--games", type=int, default=NetHackConfig.clone_games)
     parser.add_argument("--epochs", type=int, default=NetHackConfig.clone_epochs)
+    parser.add_argument("--episodes", type=int, default=NetHackConfig.eval_episodes)
     parser.add_argument("--out", type=Path, default=Path("nethack-clone"))
     args = parser.parse_args()
     torch.set_num_threads(1)
-    config, rows = NetHackConfig(clone_games=args.games, clone_epochs=args.epochs), []
+    config = NetHackConfig(
+        clone_games=args.games, clone_epochs=args.epochs, eval_episodes=args.episodes
+    )
+    rows = []
     for seed in map(int, args.seeds.split(",")):
         evaluation = derive_seed(seed, "nethack/evaluation")  # the cells' evaluation episodes
         artefact = config.pretrain(seed)
@@ -63,7 +69,8 @@ def main() -> None:
         clone = PPO_FAMILY.load(artefact / "model.zip", config.training_env())
         for who, rates in (("bot", bot_success(config, evaluation)),
                            ("clone", config.part_success(clone, evaluation))):  # fmt: skip
-            rows.append({"seed": seed, "games": args.games, "epochs": args.epochs, "player": who,
+            rows.append({"seed": seed, "games": args.games, "epochs": args.epochs,
+                         "episodes": args.episodes, "player": who,
                          **dict(zip(config.parts, rates, strict=True)),
                          "bc_loss": summary["bc_loss"] if who == "clone" else None,
                          "frames": summary["expert_frames"]})  # fmt: skip

@@ -17,7 +17,7 @@ report section, registered in :data:`forgetting_bench.registry.testbeds`.
 Importing this package registers the gymnasium ids (by entry-point strings, importing no env):
 ``forgetting_bench/AppleRetrieval-v0``, ``forgetting_bench/MultiRoomCoverage-v0`` and
 ``forgetting_bench/UnlockPickupStages-v0`` (which need the ``minigrid`` extra),
-``forgetting_bench/MontezumaRooms-v1`` (the ``atari`` extra), ``forgetting_bench/NetHackLevels-v0``
+``forgetting_bench/MontezumaRooms-v1`` (the ``atari`` extra), ``forgetting_bench/NetHackLevels-v1``
 (the ``nethack`` extra), and
 ``forgetting_bench/RoboticSequence-<name>-v<version>`` for every shipped sequence (the id's
 version is the sequence file's, bumped whenever the env's behaviour changes).
@@ -99,7 +99,7 @@ UNLOCK_PICKUP_ID = "forgetting_bench/UnlockPickupStages-v0"
 """The gymnasium id of :class:`~forgetting_bench.testbeds.babyai.env.UnlockPickupStagesEnv`."""
 MONTEZUMA_ID = "forgetting_bench/MontezumaRooms-v1"
 """The gymnasium id of :func:`~forgetting_bench.testbeds.montezuma.env.make_montezuma`."""
-NETHACK_ID = "forgetting_bench/NetHackLevels-v0"
+NETHACK_ID = "forgetting_bench/NetHackLevels-v1"
 """The gymnasium id of :class:`~forgetting_bench.testbeds.nethack.env.NetHackLevels`."""
 
 

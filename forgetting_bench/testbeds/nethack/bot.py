@@ -1,15 +1,16 @@
 """The expert of the NetHack testbed: a bot that descends (FPC clones NLD-AA's human experts,
 which cannot be downloaded here).
 
-:class:`DescendingBot` reads what the game knows (NLE's glyphs and ``blstats``, more than the
-terminal the agent sees: an expert may know more than its clone) and plays the dungeon's main
-line: if it stands on the down stairs it descends; if it has seen them it walks there (the
-shortest path over the cells it remembers); otherwise it walks to the nearest cell it has not
-stood on next to unexplored rock, and when there is none (or in 5% of its steps) it searches
-(70%) or moves at random. It confirms every ``--More--``. It is a modest expert: over 20 games
-of 3,000 steps (seeds 0–19 of :func:`play`) its deepest level was 2.2 on average (1 to 6);
-6 games reached level 3, and 10 never left level 1 (a hidden passage, a locked door: it does
-not kick) or died there.
+:class:`DescendingBot` acts on what the agent's observation shows (:mod:`.observation`), so
+that a memoryless clone can copy it: the map as displayed (NLE's glyphs, which the terminal's
+characters and colours draw), the previous step's display under it, the trail of the cells it
+has stood on on this level, and whether ``--More--`` is shown. It plays the dungeon's main
+line: at ``--More--`` it confirms; if it has just stepped onto the down stairs it descends; if
+the map shows them it walks there (the shortest path over walkable cells); otherwise it walks
+to the nearest cell off its trail next to unexplored rock, and when there is none (or in 5% of
+its steps) it searches (70%) or moves at random. It does not see the cell it stands on
+unless it has just stepped onto it (the previous display), and leaves a cell it does not see
+as it would a door (never diagonally).
 
 :func:`play` records a game: the saved game at the bot's arrival on each level (what each
 level is evaluated from) and, in an env with a ``savedir``, its ttyrec (what π_pre is cloned
@@ -18,13 +19,14 @@ from, read back by :mod:`.nld`).
 
 from __future__ import annotations
 
-from collections import Counter, deque
+from collections import deque
 
 import numpy as np
 from nle import nethack
 
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.testbeds.nethack.env import ACTIONS, NetHackLevels, SavedGame
+from forgetting_bench.testbeds.nethack.observation import Trail, shows_more, status
 
 MORE, DOWN, SEARCH = (ACTIONS.index(ord(key)) for key in ("\r", ">", "s"))
 """The actions the bot takes besides moving."""
@@ -63,33 +65,36 @@ SYMBOL, WALKABLE = _symbols()
 
 
 class DescendingBot:
-    """The bot (module docstring); its random choices drawn from ``seed``."""
+    """The bot (module docstring); its random choices drawn from ``seed``. What it keeps between
+    steps is what the observation holds: the previous step's display and the trail."""
 
     def __init__(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
-        self.level = -1
+        self.trail = Trail()
+        self.previous: np.ndarray | None = None
 
     def act(self, raw: dict[str, np.ndarray]) -> int:
-        """The action at NLE's observation ``raw`` (:data:`.env.KEYS`)."""
-        if b"--More--" in bytes(raw["tty_chars"]):
+        """The action at NLE's observation ``raw`` (:data:`.env.KEYS`), the game's next."""
+        features = status(raw["tty_chars"])
+        self.trail.update(raw["tty_cursor"], features)
+        previous, self.previous = self.previous, raw["glyphs"].copy()
+        if shows_more(features):
             return MORE
         blstats = raw["blstats"]
         here = (int(blstats[nethack.NLE_BL_Y]), int(blstats[nethack.NLE_BL_X]))
-        level = int(blstats[nethack.NLE_BL_DEPTH])
-        if level != self.level:
-            self.level, self.visited = level, Counter()
-            self.terrain = np.full(raw["glyphs"].shape, -1)
-        symbols = SYMBOL[raw["glyphs"]]
-        self.terrain[symbols >= 0] = symbols[symbols >= 0]
-        self.visited[here] += 1
-        if self.terrain[here] == DOWNSTAIRS:
+        under = SYMBOL[previous[here]] if previous is not None else -1
+        if under == DOWNSTAIRS:
             return DOWN
-        walkable = WALKABLE[raw["glyphs"]] | np.isin(self.terrain, list(_WALKABLE))
-        stairs = {tuple(p) for p in np.argwhere(self.terrain == DOWNSTAIRS)}
-        step = self._step(walkable, here, stairs.__contains__) if stairs else None
+        symbols = SYMBOL[raw["glyphs"]]
+        # The display shows the bot, not its cell: unless it has just stepped onto it, the
+        # cell may be a door, which is not left diagonally.
+        symbols[here] = under if under >= 0 else min(_DOORS)
+        walkable = WALKABLE[raw["glyphs"]]
+        stairs = {tuple(p) for p in np.argwhere(symbols == DOWNSTAIRS)}
+        step = self._step(symbols, walkable, here, stairs.__contains__) if stairs else None
         if step is None and self.rng.random() > 0.05:
-            unexplored = self.terrain == STONE
-            step = self._step(walkable, here, lambda p: self._frontier(p, unexplored))
+            unexplored = symbols == STONE
+            step = self._step(symbols, walkable, here, lambda p: self._frontier(p, unexplored))
         if step is not None:
             return _MOVE_ACTIONS[step]
         if self.rng.random() < 0.7:
@@ -98,12 +103,16 @@ class DescendingBot:
 
     def _frontier(self, cell: tuple[int, int], unexplored: np.ndarray) -> bool:
         r, c = cell
-        return not self.visited[cell] and bool(unexplored[max(r - 1, 0) : r + 2,
+        return not self.trail.cells[cell] and bool(unexplored[max(r - 1, 0) : r + 2,
                                                           max(c - 1, 0) : c + 2].any())  # fmt: skip
 
-    def _step(self, walkable: np.ndarray, start: tuple[int, int], goal) -> tuple[int, int] | None:
-        """The first move of a shortest path over ``walkable`` cells from ``start`` to a cell
-        where ``goal`` holds (breadth-first), or ``None`` if none is reachable."""
+    @staticmethod
+    def _step(
+        symbols: np.ndarray, walkable: np.ndarray, start: tuple[int, int], goal
+    ) -> tuple[int, int] | None:
+        """The first move of a shortest path over ``walkable`` cells (doors, by their map
+        ``symbols``, not entered or left diagonally) from ``start`` to a cell where ``goal``
+        holds (breadth-first), or ``None`` if none is reachable."""
         rows, columns = walkable.shape
         previous = {start: start}
         queue = deque([start])
@@ -120,7 +129,7 @@ class DescendingBot:
                 if not walkable[nxt]:
                     continue
                 diagonal = dr and dc
-                if diagonal and (self.terrain[cell] in _DOORS or self.terrain[nxt] in _DOORS):
+                if diagonal and (symbols[cell] in _DOORS or symbols[nxt] in _DOORS):
                     continue
                 previous[nxt] = cell
                 queue.append(nxt)

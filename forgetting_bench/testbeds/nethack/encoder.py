@@ -4,10 +4,11 @@ CPU's size.
 
 Each cell of the map and of the crops is embedded (its character, 256 values, in 16
 dimensions; its colour, 32 values, in 4) and read by two 3 × 3 convolutions, with stride 2 on
-the map and stride 1 on the crop (the current and the previous step's as one image of twice
-the channels); the status is scaled (:data:`STATUS_SCALE`; gold and time by log(1 + x))
-and read by a layer of 32. The three are concatenated and mapped to ``features_dim`` (ELU
-throughout). SB3 policies take it as ``features_extractor_class`` (:meth:`policy_kwargs`).
+the map (with the trail as a 21st channel) and stride 1 on the crop (the current and the
+previous step's cells as one image of twice the channels); the status is scaled
+(:data:`STATUS_SCALE`; gold and time by log(1 + x)) and read by a layer of 32. The three are
+concatenated and mapped to ``features_dim`` (ELU throughout). SB3 policies take it as
+``features_extractor_class`` (:meth:`policy_kwargs`).
 """
 
 from __future__ import annotations
@@ -17,19 +18,12 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-from forgetting_bench.testbeds.nethack.observation import (
-    COLUMNS,
-    CROP,
-    CROP_SIZE,
-    MAP_SIZE,
-    ROWS,
-    STATUS,
-)
+from forgetting_bench.testbeds.nethack.observation import COLUMNS, CROP, LAYOUT, ROWS, STATUS
 
 STATUS_SCALE = {"strength": 25, "dexterity": 25, "constitution": 25, "intelligence": 25,
                 "wisdom": 25, "charisma": 25, "depth": 10, "gold": 10, "hit_points": 50,
                 "max_hit_points": 50, "energy": 50, "max_energy": 50, "armour_class": 10,
-                "experience_level": 10, "time": 10, "hungry": 1, "weak": 1}  # fmt: skip
+                "experience_level": 10, "time": 10, "hungry": 1, "weak": 1, "more": 1}  # fmt: skip
 """What each status feature is divided by (for ``gold`` and ``time``: log(1 + x))."""
 
 _LOG = ("gold", "time")
@@ -42,7 +36,7 @@ class NetHackEncoder(BaseFeaturesExtractor):
         super().__init__(observation_space, features_dim)
         self.chars, self.colours = nn.Embedding(256, 16), nn.Embedding(32, 4)
         self.map = nn.Sequential(
-            nn.Conv2d(20, 16, 3, stride=2, padding=1), nn.ELU(),
+            nn.Conv2d(21, 16, 3, stride=2, padding=1), nn.ELU(),
             nn.Conv2d(16, 16, 3, stride=2, padding=1), nn.ELU(), nn.Flatten(),
         )  # fmt: skip
         self.crop = nn.Sequential(
@@ -59,9 +53,9 @@ class NetHackEncoder(BaseFeaturesExtractor):
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         n = len(observations)
-        sizes = (MAP_SIZE, MAP_SIZE, CROP_SIZE, CROP_SIZE, CROP_SIZE, CROP_SIZE, len(STATUS))
-        chars, colours, *crops, status = observations.split(sizes, dim=1)
-        grid = self._cells(chars, colours).reshape(n, ROWS, COLUMNS, 20)
+        chars, colours, trail, *crops, status = observations.split(list(LAYOUT.values()), dim=1)
+        grid = torch.cat([self._cells(chars, colours), trail.unsqueeze(-1)], dim=-1)
+        grid = grid.reshape(n, ROWS, COLUMNS, 21)
         window = torch.cat([self._cells(*crops[:2]), self._cells(*crops[2:])], dim=-1).reshape(
             n, CROP, CROP, 40
         )

@@ -5,18 +5,18 @@ for FPC's *imperfect-cloning gap* (FPC §3).
 **What the agent sees: the terminal.** The NetHack Learning Dataset (NLD-AA, the expert data
 FPC clones) records only the terminal: its characters, colours and cursor, and the keys
 pressed. A policy cloned from it must read what NLD has, so the observation here is made from
-the terminal alone (:func:`.observation.encode`), online as in a dataset (:mod:`.nld`):
+the terminals alone (:class:`.observation.Observer`), online as in a dataset (:mod:`.nld`):
 
-- the map: the terminal's rows 1–21 (characters and colours, 21 × 80 each);
+- the map: the terminal's rows 1–21 (characters and colours, 21 × 80 each), and the trail of
+  the cells the agent has stood on since it arrived on its level;
 - the crop: the 9 × 9 cells of the map around the cursor, where the game puts it on the agent
   (FPC's and NLE's baselines' "glyph crop", made of characters), and the previous step's
-  (the terminal hides what the agent stands on: :mod:`.observation`);
+  cells in the same window (the terminal hides what the agent stands on: :mod:`.observation`);
 - the status: the two bottom lines parsed (:func:`.observation.status`) into NLE's
-  ``blstats``' main fields, read as a player reads them.
+  ``blstats``' main fields, read as a player reads them, and whether ``--More--`` is shown.
 
-These are concatenated, in that order, into one float vector (length
-:data:`.observation.OBSERVATION_SIZE`); :class:`~.encoder.NetHackEncoder` splits it again. The
-top line (messages) is not encoded.
+These are concatenated, in that order, into one float vector (:data:`.observation.LAYOUT`);
+:class:`~.encoder.NetHackEncoder` splits it again. The top line (messages) is not encoded.
 
 **Saved games.** NLE 1.3 cannot save and restore a game (NetHack-LE/nle#12), but a game is
 deterministic given its three seeds (core, display, level generation) and the keys pressed.
@@ -34,7 +34,8 @@ default, a neutral human monk; the moon's phase is fixed so that a game does not
 the date it is played on. ``info["dlvl"]`` is the dungeon level, ``info["success"]`` whether
 the episode has descended.
 
-Version history: v0, the first.
+Version history: v0, the first; v1, the trail, the previous cells in the crop's window
+(v0: around the previous cursor) and ``more``.
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ import numpy as np
 from nle import nethack
 from nle.env.tasks import TASK_ACTIONS, NetHackScore
 
-from forgetting_bench.testbeds.nethack.observation import encode, observation_space, observe
+from forgetting_bench.testbeds.nethack.observation import Observer, observation_space
 
 ACTIONS = tuple(int(a) for a in TASK_ACTIONS)
 """The keys of the 23 actions, in NetHackScore's order (the action is an index into it)."""
@@ -96,7 +97,7 @@ class NetHackLevels(gym.Env):
         self.game = SavedGame((0, 0, 0))
         self._played: list[int] = []
         self.start_level = 1
-        self._frame = np.zeros(0, np.float32)
+        self.observer = Observer()
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -106,14 +107,16 @@ class NetHackLevels(gym.Env):
         core, display, levels = game.seeds
         self.nle.seed(core, display, reseed=False, lgen=levels)
         self.raw, _ = self.nle.reset()
-        for action in game.actions:
+        self.observer = Observer()
+        obs = self._observe()
+        for action in game.actions:  # observed as played: the trail, the previous cells
             self.raw, _, terminated, truncated, _ = self.nle.step(action)
             if terminated or truncated:
                 raise ValueError(f"a saved game ended while it was replayed: {game.seeds}")
+            obs = self._observe()
         self.game, self._played = game, []
         self.start_level = self.level
-        self._frame = self._encode()
-        return observe(self._frame, self._frame), self._info(False)
+        return obs, self._info(False)
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self.raw, reward, terminated, _, _ = self.nle.step(int(action))
@@ -121,9 +124,7 @@ class NetHackLevels(gym.Env):
         success = not terminated and self.level > self.start_level
         terminated = terminated or (self.probe and success)
         truncated = not terminated and len(self._played) >= self.max_steps
-        previous, self._frame = self._frame, self._encode()
-        obs = observe(self._frame, previous)
-        return obs, float(reward), terminated, truncated, self._info(success)
+        return self._observe(), float(reward), terminated, truncated, self._info(success)
 
     def save(self) -> SavedGame:
         """The game as it is now."""
@@ -142,9 +143,9 @@ class NetHackLevels(gym.Env):
     def close(self) -> None:
         self.nle.close()
 
-    def _encode(self) -> np.ndarray:
+    def _observe(self) -> np.ndarray:
         raw = self.raw
-        return encode(raw["tty_chars"], raw["tty_colors"], raw["tty_cursor"])
+        return self.observer.observe(raw["tty_chars"], raw["tty_colors"], raw["tty_cursor"])
 
     def _info(self, success: bool) -> dict[str, Any]:
         return {"dlvl": self.level, "success": success}

@@ -8,8 +8,9 @@ it plays (``savedir``), so :func:`index` makes a dataset of any NLE output direc
 testbed's bot's included; NLD-AA itself is indexed by ``nle.dataset.populate_db``'s
 ``add_altorg_directory`` into a database :func:`load` reads the same way.
 
-:func:`load` turns each frame into the observation of :func:`.observation.observe` (after the
-game's frame kept before it) and its key into the action of :data:`.env.ACTIONS` it is.
+:func:`load` turns each frame into its observation (an :class:`.observation.Observer` per game,
+fed the game's kept frames in order, as the agent is fed its steps) and its key into the action
+of :data:`.env.ACTIONS` it is.
 Frames whose key is none of them (a human's other commands; the space and escape NLE presses
 itself past ``--More--`` and questions, which the agent never sees), and frames where the
 game asks a yes/no question (``[yn]``, ``[ynq]``: its ``y`` is an answer, not a move), are
@@ -27,7 +28,7 @@ import nle.dataset as nld
 import numpy as np
 
 from forgetting_bench.testbeds.nethack.env import ACTIONS
-from forgetting_bench.testbeds.nethack.observation import OBSERVATION_SIZE, encode, observe
+from forgetting_bench.testbeds.nethack.observation import OBSERVATION_SIZE, Observer
 
 SEQUENCE = 256
 """Frames read per batch."""
@@ -67,7 +68,7 @@ def load(database: Path, name: str, games: int | None = None) -> Trajectories:
         gameids=ids[:games],
     )  # fmt: skip
     observations, actions, games, dropped = [], [], [], 0
-    previous: dict[int, np.ndarray] = {}  # each game's last frame kept
+    observers: dict[int, Observer] = {}
     for batch in dataset:
         ids, keys = batch["gameids"][0], batch["keypresses"][0]
         for t in np.flatnonzero(ids):  # id 0: padding after the last game
@@ -76,10 +77,11 @@ def load(database: Path, name: str, games: int | None = None) -> Trajectories:
                 dropped += 1
                 continue
             game = int(ids[t])
-            frame = encode(batch["tty_chars"][0, t], batch["tty_colors"][0, t],
-                           batch["tty_cursor"][0, t])  # fmt: skip
-            observations.append(observe(frame, previous.get(game, frame)))
-            previous[game] = frame
+            if game not in observers:
+                observers[game] = Observer()
+            observations.append(observers[game].observe(
+                batch["tty_chars"][0, t], batch["tty_colors"][0, t], batch["tty_cursor"][0, t]
+            ))  # fmt: skip
             actions.append(action)
             games.append(game)
     return Trajectories(

@@ -43,8 +43,8 @@ if TYPE_CHECKING:
 # NLE (the `nethack` extra) is imported where a game is played (.env, .bot, .nld): configs,
 # matrices and reports are read without it.
 
-CODE = ("testbeds/nethack/env.py", "testbeds/nethack/bot.py", "testbeds/nethack/nld.py",
-        "testbeds/nethack/encoder.py", "testbeds/nethack/run.py")  # fmt: skip
+CODE = tuple(f"testbeds/nethack/{name}.py"
+             for name in ("env", "observation", "bot", "nld", "encoder", "run"))  # fmt: skip
 """The testbed's code a clone depends on (with :data:`.discrete.CODE`)."""
 
 CLONE_FIELDS = ("max_steps", "width", "depth", "features", "n_envs", "n_steps", "levels",
