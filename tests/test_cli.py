@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -288,4 +289,10 @@ def test_a_discrete_smoke_matrix_runs_and_is_reported(
     code, _, _ = run(capsys, "report", str(out), "--out", str(tmp_path / "report"))
     page = (tmp_path / "report" / "report.md").read_text()
     assert code == 0 and f"### {matrix}" in page and f"{matrix}_{part}s.png" in page
-    assert "| kl" in page and "FAR: max drop" in page
+    assert "| kl" in page and "FAR: max drop" in page and "FAR: mean: − finetune" in page
+    seeds = pd.read_csv(tmp_path / "report" / "tables" / f"{matrix}_seeds.csv")
+    summaries = {cell.name: json.loads((cell / "summary.json").read_text())
+                 for cell in (out / "cells").glob(f"{matrix}-*")}  # fmt: skip
+    assert dict(zip(seeds["run_id"], seeds["far_mean"], strict=True)) == pytest.approx(
+        {run_id: summary["far_mean"] for run_id, summary in summaries.items()}
+    )

@@ -1,12 +1,15 @@
 """The report section of a discrete testbed (:mod:`~forgetting_bench.testbeds.discrete`): per-part
 success curves, forward transfer against scratch and the forgetting of the FAR parts, with 90%
-bootstrap CIs over seeds.
+bootstrap CIs over seeds, each method's difference from fine-tuning on them with its own
+two-sample CI and the smallest difference the seeds can detect, and every seed's values.
 
 A *setting* is a set of cells that share every parameter (the testbed's ``param.*``) and differ
 in method and seed; its ``scratch`` reference is the scratch cells that differ from it only in
-the testbed's ``scratch_ignores``. Forward transfer (CW; FPC App. D) of a curve is
-``(AUC − AUC_b) / (1 − AUC_b)`` per seed, AUC_b the mean over the reference's seeds. The parts
-(their names, which are FAR) are the testbed config's, made from a cell's parameters.
+the testbed's ``scratch_ignores``. Forward transfer (Continual World, Wołczyk et al. 2021; FPC
+App. D) of a curve is ``(AUC − AUC_b) / (1 − AUC_b)`` of the method's mean AUC against the
+reference's, the reference's seeds resampled too (a seed's own value, in the per-seed table, is
+against the reference's mean). The parts (their names, which are FAR) are the testbed config's,
+made from a cell's parameters.
 """
 
 from __future__ import annotations
@@ -17,12 +20,19 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from forgetting_bench.metrics.bootstrap import bootstrap_ci
+from forgetting_bench.metrics.bootstrap import (
+    bootstrap_ci,
+    bootstrap_statistic,
+    difference_of_means,
+    transfer_difference_interval,
+    transfer_interval,
+)
+from forgetting_bench.metrics.power import minimum_detectable_difference
 from forgetting_bench.metrics.transfer import auc, forward_transfer
 from forgetting_bench.report.figures import plot_method_curves
-from forgetting_bench.report.page import figure_block, table_block
+from forgetting_bench.report.page import TABLES, figure_block, table_block
 from forgetting_bench.report.results import Results, param_columns
-from forgetting_bench.report.tables import interval_table
+from forgetting_bench.report.tables import interval_table, write_table
 from forgetting_bench.testbeds.discrete import DiscreteConfig
 
 
@@ -50,7 +60,8 @@ class Section:
             f"started in it; the whole task's is from its start ({self.part} 0's where that is "
             "the task); mean over seeds with 90% bootstrap CIs. "
             "Forward transfer is against the setting's `scratch` cells: (AUC − AUC_scratch) / "
-            "(1 − AUC_scratch); — is no reference, or a reference already at 1.",
+            "(1 − AUC_scratch) of the mean AUCs, its CI resampling both groups' seeds; — is no "
+            "reference, or a reference already at 1.",
             "",
         ]  # fmt: skip
         for index, (name, setting) in enumerate(settings_of(runs)):
@@ -93,6 +104,21 @@ class Section:
             interval_table(forgetting, "measure", "method"), out,
             f"{self.testbed}_forgetting{suffix}",
         )  # fmt: skip
+        seeds = per_seed(results, setting, reference)
+        if BASELINE in set(setting["method"]):
+            lines += [
+                f"Each method against fine-tuning: its mean minus `{BASELINE}`'s, with a "
+                "two-sample 90% bootstrap CI (forward transfer's three-sample: the scratch "
+                "seeds resampled too), and the smallest difference these seeds can detect "
+                "(α = 0.10, power 0.8, from the measured spreads):",
+                "",
+            ]
+            lines += table_block(
+                interval_table(versus(seeds), "measure", "method"), out,
+                f"{self.testbed}_versus{suffix}",
+            )  # fmt: skip
+        written = write_table(seeds, out / TABLES, f"{self.testbed}_seeds{suffix}")
+        lines += [f"Every seed's values: [{written['csv']}]({TABLES}/{written['csv']}).", ""]
         panels = {labels[c]: method_curves(results, setting, c) for c in parts}
         lines += figure_block(
             lambda: plot_method_curves(panels, f"{title}: success per {self.part}"),
@@ -145,19 +171,82 @@ def auc_of(results: Results, run_id: str, curve: str) -> float:
 def _transfer(
     results: Results, setting: pd.DataFrame, reference: pd.DataFrame, curves: list[str]
 ) -> pd.DataFrame:
-    """Tidy ``method, curve, mean, low, high`` of forward transfer per curve."""
+    """Tidy ``method, curve, mean, low, high`` of forward transfer per curve (the method's and
+    the reference's seeds resampled: :func:`~forgetting_bench.metrics.bootstrap.
+    transfer_interval`); NaN without a reference."""
     rows = []
     for method, cells in setting.groupby("method", sort=False):
         for curve in curves:
-            baseline = (
-                float(np.mean([auc_of(results, r, curve) for r in reference["run_id"]]))
-                if len(reference)
-                else np.nan
-            )
             values = np.array([auc_of(results, r, curve) for r in cells["run_id"]])
-            ft = forward_transfer(values, baseline)
-            rows.append({"method": method, "curve": curve, **interval(ft)})
+            ft = dict.fromkeys(("mean", "low", "high"), np.nan)
+            if len(reference):
+                baseline = [auc_of(results, r, curve) for r in reference["run_id"]]
+                iv = transfer_interval(values, baseline)
+                ft = {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+            rows.append({"method": method, "curve": curve, **ft})
     return pd.DataFrame(rows)
+
+
+BASELINE = "finetune"
+"""The method the others are compared with (FPC's fine-tuning)."""
+
+COMPARED = {"auc.success": "forward transfer: whole task", "auc.far": "forward transfer: FAR",
+            "far_mean": "FAR: mean", "far_max_drop": "FAR: max drop"}  # fmt: skip
+"""The per-seed values each method is compared with fine-tuning on (:func:`versus`): the AUCs
+whose forward transfer is compared, and the FAR parts' summaries."""
+
+
+def per_seed(results: Results, setting: pd.DataFrame, reference: pd.DataFrame) -> pd.DataFrame:
+    """One row per cell of ``setting`` and of its scratch ``reference`` (``reference`` column):
+    ``method, seed, run_id``, the AUC of the whole task's and FAR's success (``auc.*``), their
+    forward transfer against the reference's mean AUC (``transfer.*``; NaN without one), and the
+    FAR parts' summary values."""
+    cells = pd.concat([setting, reference]).drop_duplicates("run_id")
+    cells = cells.assign(reference=cells["run_id"].isin(set(reference["run_id"])))
+    cells = cells.sort_values(["reference", "method", "seed"])
+    table = cells[["method", "seed", "run_id", "reference"]].reset_index(drop=True)
+    for curve in ("success", "far"):
+        table[f"auc.{curve}"] = [auc_of(results, r, curve) for r in table["run_id"]]
+        baseline = table.loc[table["reference"], f"auc.{curve}"].mean()
+        table[f"transfer.{curve}"] = forward_transfer(table[f"auc.{curve}"].to_numpy(), baseline)
+    for column in [c for c in cells if c.startswith("summary.far")]:
+        table[column[len("summary.") :]] = cells[column].to_numpy(float)
+    return table
+
+
+def versus(seeds: pd.DataFrame) -> pd.DataFrame:
+    """Tidy ``measure, method, mean, low, high`` from :func:`per_seed`'s table: for each
+    :data:`COMPARED` measure and method but the baseline and scratch, its mean minus
+    :data:`BASELINE`'s (two-sample bootstrap; for forward transfer three-sample, the reference's
+    seeds too: :func:`~forgetting_bench.metrics.bootstrap.transfer_difference_interval`), and a
+    ``… smallest detectable`` row (:func:`~forgetting_bench.metrics.power.
+    minimum_detectable_difference`, no interval)."""
+    own = seeds[~seeds["reference"]]
+    baseline = own[own["method"] == BASELINE]
+    rows = []
+    for column, measure in COMPARED.items():
+        for method, cells in own.groupby("method", sort=False):
+            if method in (BASELINE, "scratch"):
+                continue
+            a, b = cells[column].to_numpy(float), baseline[column].to_numpy(float)
+            if column.startswith("auc."):
+                ref = seeds.loc[seeds["reference"], column].to_numpy(float)
+                iv = transfer_difference_interval(a, b, ref) if len(ref) else None
+                transfer = "transfer." + column[len("auc.") :]
+                spread = (cells[transfer].to_numpy(float), baseline[transfer].to_numpy(float))
+            else:
+                iv = bootstrap_statistic((a, b), difference_of_means)
+                spread = (a, b)
+            diff = (
+                {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+                if iv is not None
+                else dict.fromkeys(("mean", "low", "high"), np.nan)
+            )
+            mde = minimum_detectable_difference(*spread) if iv is not None else np.nan
+            rows.append({"measure": f"{measure}: − {BASELINE}", "method": method, **diff})
+            rows.append({"measure": f"{measure}: smallest detectable", "method": method,
+                         "mean": mde, "low": np.nan, "high": np.nan})  # fmt: skip
+    return pd.DataFrame(rows, columns=["measure", "method", "mean", "low", "high"])
 
 
 def _forgetting(setting: pd.DataFrame, far: list[str], labels: dict[str, str]) -> pd.DataFrame:
