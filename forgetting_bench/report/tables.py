@@ -3,11 +3,31 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
+from forgetting_bench.metrics.bootstrap import Interval
 from forgetting_bench.storage import atomic_write_text
+
+
+def interval_row(function: Callable[..., Interval], *samples, **kwargs) -> dict[str, float]:
+    """``mean, low, high`` (a tidy table's columns) of the scalar interval ``function(*samples,
+    **kwargs)``; NaN, without calling it, unless every value of the samples is finite (a missing
+    value leaves a gap, not a number of the rest).
+
+    >>> from forgetting_bench.metrics.bootstrap import bootstrap_ci
+    >>> interval_row(bootstrap_ci, [0.5, 0.5])
+    {'mean': 0.5, 'low': 0.5, 'high': 0.5}
+    >>> interval_row(bootstrap_ci, [0.5, float("nan")])
+    {'mean': nan, 'low': nan, 'high': nan}
+    """
+    if not all(np.isfinite(np.asarray(s, dtype=float)).all() for s in samples):
+        return dict.fromkeys(("mean", "low", "high"), np.nan)
+    iv = function(*samples, **kwargs)
+    return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
 
 
 def format_interval(mean: float, low: float, high: float, digits: int = 2) -> str:

@@ -32,7 +32,7 @@ from forgetting_bench.metrics.transfer import auc, forward_transfer
 from forgetting_bench.report.figures import plot_method_curves
 from forgetting_bench.report.page import TABLES, figure_block, table_block
 from forgetting_bench.report.results import Results, param_columns
-from forgetting_bench.report.tables import interval_table, write_table
+from forgetting_bench.report.tables import interval_row, interval_table, write_table
 from forgetting_bench.testbeds.discrete import DiscreteConfig
 
 
@@ -157,10 +157,9 @@ def _reference(setting: pd.DataFrame, runs: pd.DataFrame, ignores: frozenset[str
 
 
 def interval(values: np.ndarray) -> dict[str, float]:
-    if len(values) == 0 or not np.isfinite(values).all():
+    if len(values) == 0:
         return dict.fromkeys(("mean", "low", "high"), np.nan)
-    iv = bootstrap_ci(values)
-    return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+    return interval_row(bootstrap_ci, values)
 
 
 def auc_of(results: Results, run_id: str, curve: str) -> float:
@@ -178,11 +177,9 @@ def _transfer(
     for method, cells in setting.groupby("method", sort=False):
         for curve in curves:
             values = np.array([auc_of(results, r, curve) for r in cells["run_id"]])
-            ft = dict.fromkeys(("mean", "low", "high"), np.nan)
-            if len(reference):
-                baseline = [auc_of(results, r, curve) for r in reference["run_id"]]
-                iv = transfer_interval(values, baseline)
-                ft = {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+            baseline = [auc_of(results, r, curve) for r in reference["run_id"]]
+            ft = (interval_row(transfer_interval, values, baseline) if baseline
+                  else dict.fromkeys(("mean", "low", "high"), np.nan))  # fmt: skip
             rows.append({"method": method, "curve": curve, **ft})
     return pd.DataFrame(rows)
 
@@ -229,20 +226,15 @@ def versus(seeds: pd.DataFrame) -> pd.DataFrame:
             if method in (BASELINE, "scratch"):
                 continue
             a, b = cells[column].to_numpy(float), baseline[column].to_numpy(float)
-            if column.startswith("auc."):
-                ref = seeds.loc[seeds["reference"], column].to_numpy(float)
-                iv = transfer_difference_interval(a, b, ref) if len(ref) else None
+            if not column.startswith("auc."):
+                diff = interval_row(lambda *ab: bootstrap_statistic(ab, difference_of_means), a, b)
+                mde = minimum_detectable_difference(a, b)
+            elif len(ref := seeds.loc[seeds["reference"], column].to_numpy(float)):
+                diff = interval_row(transfer_difference_interval, a, b, ref)
                 transfer = "transfer." + column[len("auc.") :]
-                spread = (cells[transfer].to_numpy(float), baseline[transfer].to_numpy(float))
+                mde = minimum_detectable_difference(cells[transfer], baseline[transfer])
             else:
-                iv = bootstrap_statistic((a, b), difference_of_means)
-                spread = (a, b)
-            diff = (
-                {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
-                if iv is not None
-                else dict.fromkeys(("mean", "low", "high"), np.nan)
-            )
-            mde = minimum_detectable_difference(*spread) if iv is not None else np.nan
+                diff, mde = dict.fromkeys(("mean", "low", "high"), np.nan), np.nan
             rows.append({"measure": f"{measure}: − {BASELINE}", "method": method, **diff})
             rows.append({"measure": f"{measure}: smallest detectable", "method": method,
                          "mean": mde, "low": np.nan, "high": np.nan})  # fmt: skip

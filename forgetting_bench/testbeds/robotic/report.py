@@ -25,7 +25,6 @@ import dataclasses
 import json
 import re
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,6 +45,7 @@ from forgetting_bench.metrics.bootstrap import (
 from forgetting_bench.metrics.power import minimum_detectable_difference
 from forgetting_bench.metrics.transfer import auc, forward_transfer
 from forgetting_bench.report.results import Results
+from forgetting_bench.report.tables import interval_row
 from forgetting_bench.runs.rundir import CONFIG, RunDirectory
 from forgetting_bench.testbeds.robotic.run import SCRATCH_IGNORES
 from forgetting_bench.testbeds.robotic.sequences import TaskSequence, load_sequence
@@ -387,19 +387,15 @@ def transfer_table(
 def _transfer(values: np.ndarray, reference: np.ndarray | None, seed: int) -> dict[str, float]:
     """``mean, low, high`` of the forward transfer of AUCs ``values[seed]`` against
     ``reference[seed]`` (two-sample bootstrap); NaN without a reference or a value."""
-    if reference is None or not (np.isfinite(values).all() and np.isfinite(reference).all()):
+    if reference is None:
         return dict.fromkeys(("mean", "low", "high"), np.nan)
-    iv = transfer_interval(values, reference, seed=seed)
-    return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+    return interval_row(transfer_interval, values, reference, seed=seed)
 
 
 def _interval(values: np.ndarray, seed: int) -> dict[str, float]:
     """``mean, low, high`` of ``values[seed]`` (90% bootstrap); NaN unless every value is finite
     (a missing reference or summary value leaves a gap, not a mean of the rest)."""
-    if not np.isfinite(values).all():
-        return dict.fromkeys(("mean", "low", "high"), np.nan)
-    iv = bootstrap_ci(values, seed=seed)
-    return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
+    return interval_row(bootstrap_ci, values, seed=seed)
 
 
 def _aucs(results: Results, run_ids: list[str], metric: str) -> np.ndarray:
@@ -553,7 +549,7 @@ def headline(results: Results, setting: Setting, seed: int = 0) -> pd.DataFrame:
             values = measure.values[label]
             row = {"measure": measure.name, "method": label, "seeds": len(values)}
             rows.append({**row, "statistic": MEAN, **_mean(measure, label, seed)})
-            rows.append({**row, "statistic": IQM, **_estimate(iqm, values, seed=seed)})
+            rows.append({**row, "statistic": IQM, **interval_row(iqm, values, seed=seed)})
             if label in (BASELINE, "scratch") or BASELINE not in measure.values:
                 continue
             other = measure.values[BASELINE]
@@ -562,7 +558,7 @@ def headline(results: Results, setting: Setting, seed: int = 0) -> pd.DataFrame:
             finite = np.isfinite(values).all() and np.isfinite(other).all()
             rows.append({**row, "statistic": MDE, "mean": mde if finite else np.nan,
                          "low": np.nan, "high": np.nan})  # fmt: skip
-            poi = _estimate(probability_of_improvement, values, other, seed=seed)
+            poi = interval_row(probability_of_improvement, values, other, seed=seed)
             rows.append({**row, "statistic": POI, **poi})
     return pd.DataFrame(rows)
 
@@ -577,24 +573,13 @@ def _versus(measure: Measure, label: str, seed: int) -> dict[str, float]:
     """The method's mean minus fine-tuning's, with its two- (or three-) sample interval."""
     if measure.auc is not None:
         samples = (measure.auc[label], measure.auc[BASELINE], measure.reference_auc)
-        return _estimate(transfer_difference_interval, *samples, seed=seed)
-    return _estimate(_difference, measure.values[label], measure.values[BASELINE], seed=seed)
+        return interval_row(transfer_difference_interval, *samples, seed=seed)
+    return interval_row(_difference, measure.values[label], measure.values[BASELINE], seed=seed)
 
 
 def _difference(a: np.ndarray, b: np.ndarray, seed: int) -> Interval:
     """``mean(a) − mean(b)``, two-sample bootstrap (a group of one seed held as it is)."""
     return bootstrap_statistic((a, b), difference_of_means, seed=seed)
-
-
-def _estimate(
-    function: Callable[..., Interval], *samples: np.ndarray, seed: int
-) -> dict[str, float]:
-    """``mean, low, high`` of the interval ``function(*samples, seed=seed)``; NaN unless every
-    value of the samples is finite (a missing value leaves a gap, not a number of the rest)."""
-    if not all(np.isfinite(s).all() for s in samples):
-        return dict.fromkeys(("mean", "low", "high"), np.nan)
-    iv = function(*samples, seed=seed)
-    return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
 
 
 def seed_counts(setting: Setting) -> dict[str, int]:
