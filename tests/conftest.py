@@ -31,6 +31,15 @@ from forgetting_bench.testbeds.stitched import StitchedEnv
 # other core's tests for both cores.
 torch.set_num_threads(1)
 
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Iterator[None]:
+    """Every test starts on one thread, whatever the one before it set. A test that left two
+    made the next ones in its worker wait on a thread the other worker's test held: measured,
+    a 2-second SAC test took 84 s in the suite after one that ended on two threads."""
+    yield
+    torch.set_num_threads(1)
+
 TINY_MATRIX = """
 description = "tiny: two MDP scenarios and a 2x2 AppleRetrieval grid"
 
