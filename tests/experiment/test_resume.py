@@ -22,10 +22,10 @@ from forgetting_bench.runs.rundir import CELLS, RunDirectory
 SMOKE = {c.method: c for c in load_matrix("main")[0].cells("smoke")}
 PARAMS = {
     **json.loads(json.dumps(SMOKE["bc"].to_dict()["params"])),
-    "steps": 400,
+    "steps": 300,
     "eval_every": 100,
-}
-PPO = {"agent": "ppo", "pretrain": "bc", "steps": 512, "eval_every": 128, "n_steps": 64}  # BC only
+}  # killed once the checkpoint at 200 is written, before the run ends at 300
+PPO = {"agent": "ppo", "pretrain": "bc", "steps": 384, "eval_every": 128, "n_steps": 64}  # BC only
 
 
 def _matrix(path: Path, params: dict, method: str) -> Path:
