@@ -1,5 +1,6 @@
 """How fast RND-PPO learns Room 7 from Room 7 starts (issue 15, part 3): the pre-training of
-``MontezumaConfig``'s defaults (but ``pretrain_steps``), with both rooms' probes every
+``MontezumaConfig``'s defaults (but ``pretrain_steps``; its episodes confined to the FAR rooms,
+as the testbed's ``pretraining_env``), with both rooms' probes every
 ``--every`` steps, for each seed of ``--seeds``. Writes ``OUT/pretraining.csv`` (seed, step,
 Room 1's and Room 7's success) as it goes.
 
@@ -19,7 +20,7 @@ from forgetting_bench.agents.families import RND_FAMILY
 from forgetting_bench.seeding import derive_seed
 from forgetting_bench.storage import atomic_write_text
 from forgetting_bench.testbeds import discrete
-from forgetting_bench.testbeds.montezuma.run import ROOMS, MontezumaConfig
+from forgetting_bench.testbeds.montezuma.run import MontezumaConfig
 
 
 def main() -> None:
@@ -35,9 +36,8 @@ def main() -> None:
     rows = []
     for seed in map(int, args.seeds.split(",")):
         torch.manual_seed(seed)
-        model = discrete.fresh_agent(
-            config, seed, "CnnPolicy", config.training_env(ROOMS[1]), "pretrain"
-        )
+        env = config.pretraining_env()
+        model = discrete.fresh_agent(config, seed, "CnnPolicy", env, "pretrain")
         for step in range(0, args.steps + 1, args.every):
             if step:
                 episodes = derive_seed(seed, "analysis/montezuma-pretraining", step)

@@ -36,9 +36,8 @@ import numpy as np
 def _umask() -> int:
     """The process's umask: read from ``/proc`` where Linux has it (reading it with
     ``os.umask`` means setting it, for a moment, under every thread)."""
-    with contextlib.suppress(OSError, StopIteration, ValueError):
-        with open("/proc/self/status") as status:
-            return int(next(line for line in status if line.startswith("Umask:")).split()[1], 8)
+    with contextlib.suppress(OSError, StopIteration, ValueError), open("/proc/self/status") as f:
+        return int(next(line for line in f if line.startswith("Umask:")).split()[1], 8)
     mask = os.umask(0o077)
     os.umask(mask)
     return mask

@@ -40,6 +40,7 @@ def _one_torch_thread() -> Iterator[None]:
     yield
     torch.set_num_threads(1)
 
+
 TINY_MATRIX = """
 description = "tiny: two MDP scenarios and a 2x2 AppleRetrieval grid"
 

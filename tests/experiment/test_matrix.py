@@ -149,8 +149,10 @@ def test_the_toy_matrix_covers_both_sweeps() -> None:
 
 
 FPC_MATRICES = {  # FPC's Meta-World experiments (FPC App. D): matrix -> what it sweeps
-    "main": ("method", {"scratch", "finetune", "l2", "ewc", "bc", "em", "kl", "mas", "agem",
-                        "packnet"}),
+    "main": (
+        "method",
+        {"scratch", "finetune", "l2", "ewc", "bc", "em", "kl", "mas", "agem", "packnet"},
+    ),
     "prefix": ("sequence", {"prefix-1", "prefix-2", "prefix-3", "prefix-4"}),
     "network-size": ("width", {256, 512, 1024}),
     "bc-memory": ("bc.memory_size", {100, 1_000, 10_000}),  # a method's parameter

@@ -108,7 +108,7 @@ def test_room_7_is_on_the_pyramid_s_second_floor_whose_ladder_goes_down_to_13_th
 
 def test_confined_episodes_end_on_entering_a_close_room() -> None:
     """Walking back out of Room 7 ends a confined episode in Room 6, unsolved; a random policy
-    from Room 7 acts in no CLOSE room."""
+    from Room 7 acts in no CLOSE room; pre-training's episodes are confined ones."""
     env, _, _ = _room7(end_on_success=False, confined=True)
     for _ in range(20):
         _, _, terminated, _, info = env.step(LEFT)
@@ -128,6 +128,10 @@ def test_confined_episodes_end_on_entering_a_close_room() -> None:
         assert not acted_in & CLOSE_ROOMS
     with pytest.raises(ValueError, match=r"invalid confined=True from room 1; valid: from room 7"):
         make_montezuma(1, confined=True)
+    # π_pre's training episodes, for the testbed and analysis/montezuma_pretraining.py alike.
+    pretraining = MontezumaConfig(n_envs=2).pretraining_env()
+    assert pretraining.get_attr("confined") == [True] * 2
+    assert pretraining.get_attr("start_room") == [7] * 2
 
 
 def test_starts_are_drawn_by_the_seed_and_the_lasers_phase() -> None:

@@ -14,10 +14,10 @@ probability 1/4, is drawn afresh), the learning rate is multiplied by 0.8 or 1.2
 afresh, log-uniformly from 1e-4 to 1e-3). The score (:data:`SCORES`, method parameter
 ``score``) is by default the member's success at the finest level at the chunk's end, on
 selection episodes apart from the evaluation's (``success``: our stand-in for the paper's
-evaluation games, which are played with the full action space), or the mean return of its training episodes in the chunk, at the levels it acts
-at (``return``: the score before issue 34, which favours a member that acts coarsely on a task
-that coarse actions solve fastest). Every member starts at level 0 and the configured learning
-rate.
+evaluation games, which are played with the full action space), or the mean return of its
+training episodes in the chunk, at the levels it acts at (``return``: the score before issue
+34, which favours a member that acts coarsely on a task that coarse actions solve fastest).
+Every member starts at level 0 and the configured learning rate.
 
 A cell of testbed ``gas`` with ``schedule = "pbt"`` runs such a population on Ray (a local
 cluster of ``population`` CPUs is started if none is connected; each member a trial of one CPU

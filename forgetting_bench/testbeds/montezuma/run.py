@@ -126,6 +126,11 @@ class MontezumaConfig(discrete.DiscreteConfig):
 
         return discrete.vector_env(make, self.n_envs)
 
+    def pretraining_env(self):
+        """π_pre's training episodes: from Room 7, confined to the FAR rooms (FPC pre-trains on
+        the game from Room 7 on)."""
+        return self.training_env(ROOMS[1], confined=True)
+
     def pretrain(self, seed: int) -> Path:
         return discrete.cached_artefact(
             self, seed, PRETRAIN_FIELDS, CODE,
@@ -160,6 +165,6 @@ def _pretrain(config: MontezumaConfig, seed: int, inputs: dict[str, Any], out: P
     (ended on entering a CLOSE one, as FPC pre-trains from Room 7 on); then the Room 7 states
     π_pre visits (while there: the probe's episodes)."""
     discrete.pretrain_rl(
-        config, seed, inputs, out, "CnnPolicy", config.training_env(ROOMS[1], confined=True),
+        config, seed, inputs, out, "CnnPolicy", config.pretraining_env(),
         config.make_env(ROOMS[1], probe=True, confined=True), np.uint8,
     )  # fmt: skip
