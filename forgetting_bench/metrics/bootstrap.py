@@ -66,6 +66,18 @@ def bootstrap_difference(
     return bootstrap_statistic((x, y), difference_of_means, confidence, n_resamples, seed)
 
 
+def mean_difference(a: ArrayLike, b: ArrayLike, seed: int = 0) -> Interval:
+    """``mean(a) − mean(b)`` with a two-sample percentile bootstrap interval, as
+    :func:`bootstrap_difference`, but a group of one seed is held as it is (the reports' method
+    − fine-tuning, where a setting may have one seed).
+
+    >>> iv = mean_difference([0.6, 0.6], [0.5])
+    >>> round(float(iv.estimate), 6), round(float(iv.low), 6), round(float(iv.high), 6)
+    (0.1, 0.1, 0.1)
+    """
+    return bootstrap_statistic((a, b), difference_of_means, seed=seed)
+
+
 def transfer_interval(
     auc_method: ArrayLike,
     auc_reference: ArrayLike,
@@ -208,8 +220,8 @@ def _mean(x: np.ndarray, axis: int) -> np.ndarray:
 
 def difference_of_means(u: np.ndarray, v: np.ndarray, axis: int = 0) -> np.ndarray:
     """``mean(u) − mean(v)`` along ``axis``: :func:`bootstrap_statistic`'s statistic of a
-    two-sample difference (:func:`bootstrap_difference` refuses groups of one seed; this does
-    not)."""
+    two-sample difference (:func:`bootstrap_difference` refuses groups of one seed;
+    :func:`mean_difference` does not)."""
     return u.mean(axis=axis) - v.mean(axis=axis)
 
 

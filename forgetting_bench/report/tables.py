@@ -13,6 +13,11 @@ from forgetting_bench.metrics.bootstrap import Interval
 from forgetting_bench.storage import atomic_write_text
 
 
+def nan_row() -> dict[str, float]:
+    """The ``mean, low, high`` of a missing value."""
+    return dict.fromkeys(("mean", "low", "high"), np.nan)
+
+
 def interval_row(function: Callable[..., Interval], *samples, **kwargs) -> dict[str, float]:
     """``mean, low, high`` (a tidy table's columns) of the scalar interval ``function(*samples,
     **kwargs)``; NaN, without calling it, unless every value of the samples is finite (a missing
@@ -25,7 +30,7 @@ def interval_row(function: Callable[..., Interval], *samples, **kwargs) -> dict[
     {'mean': nan, 'low': nan, 'high': nan}
     """
     if not all(np.isfinite(np.asarray(s, dtype=float)).all() for s in samples):
-        return dict.fromkeys(("mean", "low", "high"), np.nan)
+        return nan_row()
     iv = function(*samples, **kwargs)
     return {"mean": float(iv.estimate), "low": float(iv.low), "high": float(iv.high)}
 

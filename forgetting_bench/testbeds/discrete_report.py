@@ -22,8 +22,7 @@ import pandas as pd
 
 from forgetting_bench.metrics.bootstrap import (
     bootstrap_ci,
-    bootstrap_statistic,
-    difference_of_means,
+    mean_difference,
     transfer_difference_interval,
     transfer_interval,
 )
@@ -32,7 +31,7 @@ from forgetting_bench.metrics.transfer import auc, forward_transfer
 from forgetting_bench.report.figures import plot_method_curves
 from forgetting_bench.report.page import TABLES, figure_block, table_block
 from forgetting_bench.report.results import Results, param_columns
-from forgetting_bench.report.tables import interval_row, interval_table, write_table
+from forgetting_bench.report.tables import interval_row, interval_table, nan_row, write_table
 from forgetting_bench.testbeds.discrete import DiscreteConfig
 
 
@@ -158,7 +157,7 @@ def _reference(setting: pd.DataFrame, runs: pd.DataFrame, ignores: frozenset[str
 
 def interval(values: np.ndarray) -> dict[str, float]:
     if len(values) == 0:
-        return dict.fromkeys(("mean", "low", "high"), np.nan)
+        return nan_row()
     return interval_row(bootstrap_ci, values)
 
 
@@ -178,8 +177,7 @@ def _transfer(
         for curve in curves:
             values = np.array([auc_of(results, r, curve) for r in cells["run_id"]])
             baseline = [auc_of(results, r, curve) for r in reference["run_id"]]
-            ft = (interval_row(transfer_interval, values, baseline) if baseline
-                  else dict.fromkeys(("mean", "low", "high"), np.nan))  # fmt: skip
+            ft = interval_row(transfer_interval, values, baseline) if baseline else nan_row()
             rows.append({"method": method, "curve": curve, **ft})
     return pd.DataFrame(rows)
 
@@ -227,14 +225,14 @@ def versus(seeds: pd.DataFrame) -> pd.DataFrame:
                 continue
             a, b = cells[column].to_numpy(float), baseline[column].to_numpy(float)
             if not column.startswith("auc."):
-                diff = interval_row(lambda *ab: bootstrap_statistic(ab, difference_of_means), a, b)
+                diff = interval_row(mean_difference, a, b)
                 mde = minimum_detectable_difference(a, b)
             elif len(ref := seeds.loc[seeds["reference"], column].to_numpy(float)):
                 diff = interval_row(transfer_difference_interval, a, b, ref)
                 transfer = "transfer." + column[len("auc.") :]
                 mde = minimum_detectable_difference(cells[transfer], baseline[transfer])
             else:
-                diff, mde = dict.fromkeys(("mean", "low", "high"), np.nan), np.nan
+                diff, mde = nan_row(), np.nan
             rows.append({"measure": f"{measure}: − {BASELINE}", "method": method, **diff})
             rows.append({"measure": f"{measure}: smallest detectable", "method": method,
                          "mean": mde, "low": np.nan, "high": np.nan})  # fmt: skip

@@ -35,17 +35,15 @@ from forgetting_bench import registry
 from forgetting_bench.errors import ForgettingBenchError, RunDirectoryError
 from forgetting_bench.metrics.aggregates import iqm, performance_profile, probability_of_improvement
 from forgetting_bench.metrics.bootstrap import (
-    Interval,
     bootstrap_ci,
-    bootstrap_statistic,
-    difference_of_means,
+    mean_difference,
     transfer_difference_interval,
     transfer_interval,
 )
 from forgetting_bench.metrics.power import minimum_detectable_difference
 from forgetting_bench.metrics.transfer import auc, forward_transfer
 from forgetting_bench.report.results import Results
-from forgetting_bench.report.tables import interval_row
+from forgetting_bench.report.tables import interval_row, nan_row
 from forgetting_bench.runs.rundir import CONFIG, RunDirectory
 from forgetting_bench.testbeds.robotic.run import SCRATCH_IGNORES
 from forgetting_bench.testbeds.robotic.sequences import TaskSequence, load_sequence
@@ -388,7 +386,7 @@ def _transfer(values: np.ndarray, reference: np.ndarray | None, seed: int) -> di
     """``mean, low, high`` of the forward transfer of AUCs ``values[seed]`` against
     ``reference[seed]`` (two-sample bootstrap); NaN without a reference or a value."""
     if reference is None:
-        return dict.fromkeys(("mean", "low", "high"), np.nan)
+        return nan_row()
     return interval_row(transfer_interval, values, reference, seed=seed)
 
 
@@ -574,12 +572,7 @@ def _versus(measure: Measure, label: str, seed: int) -> dict[str, float]:
     if measure.auc is not None:
         samples = (measure.auc[label], measure.auc[BASELINE], measure.reference_auc)
         return interval_row(transfer_difference_interval, *samples, seed=seed)
-    return interval_row(_difference, measure.values[label], measure.values[BASELINE], seed=seed)
-
-
-def _difference(a: np.ndarray, b: np.ndarray, seed: int) -> Interval:
-    """``mean(a) − mean(b)``, two-sample bootstrap (a group of one seed held as it is)."""
-    return bootstrap_statistic((a, b), difference_of_means, seed=seed)
+    return interval_row(mean_difference, measure.values[label], measure.values[BASELINE], seed=seed)
 
 
 def seed_counts(setting: Setting) -> dict[str, int]:
