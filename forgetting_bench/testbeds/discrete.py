@@ -52,6 +52,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv
 
 from forgetting_bench import registry
+from forgetting_bench.agents.acting import acting
 from forgetting_bench.agents.families import PPO_FAMILY, PPOFamily
 from forgetting_bench.agents.sb3_logging import make_logger
 from forgetting_bench.config import (
@@ -254,15 +255,16 @@ def success_rate(model: Any, episodes: Iterable[tuple[gym.Env, np.ndarray]]) -> 
     taken from the iterable once the one before has been played) that the stochastic policy of
     ``model`` plays to ``info["success"]`` (a ``Discrete`` action is stepped as an ``int``)."""
     solved = played = 0
-    for env, obs in episodes:
-        done, info = False, {}
-        while not done:
-            action = model.predict(obs, deterministic=False)[0]
-            action = action.item() if action.ndim == 0 else action
-            obs, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
-        solved += bool(info.get("success"))
-        played += 1
+    with acting(model) as act:
+        for env, obs in episodes:
+            done, info = False, {}
+            while not done:
+                action = act(obs, False)
+                action = action.item() if action.ndim == 0 else action
+                obs, _, terminated, truncated, info = env.step(action)
+                done = terminated or truncated
+            solved += bool(info.get("success"))
+            played += 1
     return solved / played
 
 

@@ -57,6 +57,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import Tensor, nn
 
 from forgetting_bench import registry
+from forgetting_bench.agents.acting import acting
 from forgetting_bench.agents.discrete_sac import DiscreteSACPolicy
 from forgetting_bench.agents.prior_sac import PriorSACPolicy
 from forgetting_bench.agents.training_state import load_training_state
@@ -258,12 +259,10 @@ class PTGMLearner(Learner):
         family.learn(self.model, steps // self.high.k, episode_seed, first)
 
     def evaluate(self, step: int, known: list[int]) -> tuple[dict, np.ndarray | None]:
-        def policy(obs: np.ndarray, deterministic: bool) -> np.ndarray:
-            return self.model.predict(obs, deterministic=deterministic)[0]
-
         seeds = evaluation_seeds(self.seed, self.config.eval_episodes)
         row = {"step": step, "env_steps": self.env.total_low_level_steps}
-        row |= success_row(self.eval_env, policy, seeds)
+        with acting(self.model) as policy:
+            row |= success_row(self.eval_env, policy, seeds)
         obs = torch.as_tensor(self.probe_observations)
         row |= prior_divergences(self.model.policy, obs)
         row |= high_level_cka(self.reference, self.model.policy, obs, self.probe_actions)

@@ -51,6 +51,7 @@ import pandas as pd
 import torch
 
 from forgetting_bench import registry
+from forgetting_bench.agents.acting import acting
 from forgetting_bench.agents.buffers import EpisodicMemoryBuffer
 from forgetting_bench.agents.families import AgentFamily
 from forgetting_bench.agents.regularised import RegularisedAlgorithm
@@ -565,11 +566,11 @@ def _evaluate(
     """The metrics row at ``step`` and the log-likelihood of the expert's and of π_pre's action
     at every probe state, ``(2, n)``. ``known`` are the pre-trained stages (whose heads the CKA
     probes); ``prior`` is π_pre's policy."""
-
-    def policy(obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        return model.predict(obs, deterministic=deterministic)[0]
-
-    row = {"step": step, **success_row(env, policy, evaluation_seeds(seed, config.eval_episodes))}
+    with acting(model) as policy:
+        row = {
+            "step": step,
+            **success_row(env, policy, evaluation_seeds(seed, config.eval_episodes)),
+        }
     obs = probes.observations
     loglik = np.stack([
         family.log_likelihood(model.policy, obs, probes.expert_actions),
