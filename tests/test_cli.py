@@ -267,22 +267,35 @@ def test_a_vpt_smoke_cell_runs_from_its_matrix_and_is_reported(
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("matrix", "part"), [("minigrid", "room"), ("babyai", "stage"), ("montezuma", "part")]
+    ("matrix", "part", "methods"),
+    [
+        ("minigrid", "room", None),
+        ("babyai", "stage", None),
+        ("montezuma", "part", "finetune,ewc,kl"),
+    ],
 )
 def test_a_discrete_smoke_matrix_runs_and_is_reported(
     matrix: str,
     part: str,
+    methods: str | None,
     capsys: pytest.CaptureFixture[str],
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """minigrid:smoke, babyai:smoke and montezuma:smoke end to end from the CLI: π_pre (PPO
-    from the far rooms; the BabyAI bot's clone; RND-PPO from Room 7), its five methods, and the
-    report's section with its tables and figures."""
+    from the far rooms; the BabyAI bot's clone; RND-PPO from Room 7), its methods, and the
+    report's section with its tables and figures. Montezuma runs three of its five (a cell of
+    its CNN takes 5-12 s here; BC and scratch are the same code as MiniGrid's): fine-tuning, the
+    reference of the report's differences, EWC, whose Fisher is the one part the CNN changes,
+    and KL."""
     monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "out"
-    code, printed, _ = run(capsys, "run", f"{matrix}:smoke", "--out", str(out), "--no-progress")
-    assert code == 0 and "5 ran, 0 already complete, 0 failed" in printed
+    argv = ["run", f"{matrix}:smoke", "--out", str(out), "--no-progress"]
+    if methods is not None:  # else the matrix's five
+        argv += ["--methods", methods]
+    count = 5 if methods is None else len(methods.split(","))
+    code, printed, _ = run(capsys, *argv)
+    assert code == 0 and f"{count} ran, 0 already complete, 0 failed" in printed
     for cell in (out / "cells").glob(f"{matrix}-*"):
         scalars = _tensorboard_steps(cell)
         assert len(scalars["eval/success"]) == 3 and "train/entropy_loss" in scalars, cell

@@ -101,14 +101,7 @@ def _start(matrix: Path, out: Path) -> subprocess.Popen:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        preexec_fn=_ctrl_c_as_in_a_terminal,
     )
-
-
-def _ctrl_c_as_in_a_terminal() -> None:
-    """SIGINT's default disposition for the driver: a shell that starts a job in the background
-    (``.ci/run &``) makes it ignore SIGINT, and Python keeps an inherited SIG_IGN."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _wait_for_some(out: Path, proc: subprocess.Popen, count: int = 1) -> None:
@@ -120,24 +113,18 @@ def _wait_for_some(out: Path, proc: subprocess.Popen, count: int = 1) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("how", ["SIGKILL", "SIGINT"])
 def test_a_killed_matrix_resumes_and_matches_an_uninterrupted_run(
-    interruptible_matrix: Path, interrupted_reference: Path, tmp_path: Path, how: str
+    interruptible_matrix: Path, interrupted_reference: Path, tmp_path: Path
 ) -> None:
+    """SIGKILL to the driver and its workers, with no chance to clean up (Ctrl-C and SIGTERM,
+    which do clean up, are test_faults' interrupted-run test)."""
     matrix, reference = interruptible_matrix, interrupted_reference
     cells = _cells(matrix)
     out = tmp_path / "out"
     proc = _start(matrix, out)
     _wait_for_some(out, proc)
-    if how == "SIGKILL":
-        os.killpg(
-            proc.pid, signal.SIGKILL
-        )  # the driver and its workers, with no chance to clean up
-        proc.wait()
-    else:
-        proc.send_signal(signal.SIGINT)  # Ctrl-C reaches the driver
-        stdout, stderr = proc.communicate(timeout=60)
-        assert proc.returncode == 130 and "rerun the command to resume" in stderr, (stdout, stderr)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
     done = _completed(out)
     assert 0 < len(done) < len(cells)
     for run_id in done:  # complete means whole

@@ -241,30 +241,44 @@ def test_an_output_path_that_cannot_be_written_is_one_line_and_exit_2(
     assert _tree(tmp_path) == before
 
 
+def _ctrl_c_as_in_a_terminal() -> None:
+    """SIGINT's default disposition for the driver: a shell that starts a job in the background
+    (``.ci/run &``) makes it ignore SIGINT, and Python keeps an inherited SIG_IGN."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="reads the driver's children from /proc")
-@pytest.mark.parametrize("to", ["driver", "process group"])
-def test_sigterm_stops_the_run_like_ctrl_c(
-    interruptible_matrix: Path, tmp_path: Path, to: str
+@pytest.mark.parametrize(
+    ("how", "to", "code"),
+    [("SIGINT", "driver", 130), ("SIGTERM", "driver", 143), ("SIGTERM", "process group", 143)],
+)
+def test_ctrl_c_and_sigterm_stop_the_run_keeping_its_complete_cells(
+    interruptible_matrix: Path, tmp_path: Path, how: str, to: str, code: int
 ) -> None:
+    """Ctrl-C (SIGINT to the driver), ``kill PID`` and a batch system's SIGTERM to the process
+    group: one line, the workers gone, the complete cells whole (resuming them is
+    test_executor's killed-matrix test)."""
     matrix, out = interruptible_matrix, tmp_path / "out"
     argv = [sys.executable, "-m", "forgetting_bench.cli", "run", str(matrix), "--out", str(out),
             "--workers", "2", "--no-progress"]  # fmt: skip
     proc = subprocess.Popen(
-        argv, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+        argv, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=_ctrl_c_as_in_a_terminal,
+    )  # fmt: skip
     deadline = time.monotonic() + 120
     while not list(out.glob(f"{CELLS}/*/COMPLETE")):
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() < deadline
         time.sleep(0.02)
     workers = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+    signum = getattr(signal, how)
     if to == "driver":
-        proc.send_signal(signal.SIGTERM)  # `kill PID`
+        proc.send_signal(signum)  # Ctrl-C, or `kill PID`
     else:
-        os.killpg(proc.pid, signal.SIGTERM)  # a batch system or `timeout` ending the job
+        os.killpg(proc.pid, signum)  # a batch system or `timeout` ending the job
     _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 143
+    assert proc.returncode == code
     # One line: no traceback, no "leaked semaphore" warning of multiprocessing.
     assert stderr.splitlines() == [
         "forgetting-bench: interrupted; complete cells are kept, rerun the command to resume"

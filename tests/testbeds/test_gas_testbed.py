@@ -120,16 +120,25 @@ def test_a_pbt_population_on_a_local_ray_cluster(tmp_path: Path, make_method) ->
     """Ray Tune's PBT over two members: they report every chunk, the bottom one copies the top
     one and mutates its learning rate (and frontier); the cell records the best member's row
     at each step; a rerun restores the finished experiment and returns the same numbers, and so
-    does a run from the start (synchronous PBT, seeded draws)."""
-    config = GASConfig(**TINY)
+    does a run from the start (synchronous PBT, seeded draws). The first run starts its own
+    local cluster; the other two share one the test starts (each start and stop costs
+    seconds)."""
+    import ray
+
+    config = GASConfig(**{**TINY, "steps": 256})  # one copy, after the first report
     method = make_method("gas", schedule="pbt", population=2, perturb_every=1)
+    # A log left by a run Tune cannot restore is not this run's.
+    stale = tmp_path / "pbt" / "reports" / "member0.jsonl"
+    stale.parent.mkdir(parents=True)
+    stale.write_text(json.dumps({"score": 99.0, "step": 0, "member": 0, "row": "{}"}) + "\n")
     result = run_gas(config, 0, method, work_dir=tmp_path)
+    assert not ray.is_initialized()  # the cell's own cluster is stopped
     metrics = result.metrics
-    assert list(metrics["step"]) == [0, 256, 512]
+    assert list(metrics["step"]) == [0, 256]
     assert {"level0", "success", "frontier", "learning_rate", "member",
             "population_success"} <= set(metrics)  # fmt: skip
     members = [pd.read_csv(p) for p in (tmp_path / "pbt" / "population").glob("m*/progress.csv")]
-    assert len(members) == 2 and all(m["step"].iloc[-1] == 512 for m in members)
+    assert len(members) == 2 and all(m["step"].iloc[-1] == 256 for m in members)
     reports = pd.concat(members)  # a member that copied another may report a step again
     rates = [json.loads(row)["learning_rate"] for row in reports["row"]]
     assert any(rate != config.learning_rate for rate in rates)  # mutated
@@ -137,14 +146,16 @@ def test_a_pbt_population_on_a_local_ray_cluster(tmp_path: Path, make_method) ->
     # result dataframe of a member that copied another can miss some).
     logs = sorted((tmp_path / "pbt" / "reports").glob("member*.jsonl"))
     for log in logs:
-        steps = {json.loads(line)["step"] for line in log.read_text().splitlines()}
-        assert steps == {0, 256, 512}, log
+        lines = [json.loads(line) for line in log.read_text().splitlines()]
+        assert {line["step"] for line in lines} == {0, 256} and 99.0 not in {
+            line["score"] for line in lines
+        }, log
     assert len(logs) == 2
-    again = run_gas(config, 0, method, work_dir=tmp_path)
-    pd.testing.assert_frame_equal(again.metrics, metrics)
-    # A log left by a run Tune cannot restore is not this run's.
-    stale = tmp_path / "anew" / "pbt" / "reports" / "member0.jsonl"
-    stale.parent.mkdir(parents=True)
-    stale.write_text(json.dumps({"score": 99.0, "step": 0, "member": 0, "row": "{}"}) + "\n")
-    anew = run_gas(config, 0, method, work_dir=tmp_path / "anew")
-    pd.testing.assert_frame_equal(anew.metrics, metrics)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        again = run_gas(config, 0, method, work_dir=tmp_path)
+        pd.testing.assert_frame_equal(again.metrics, metrics)
+        anew = run_gas(config, 0, method, work_dir=tmp_path / "anew")
+        pd.testing.assert_frame_equal(anew.metrics, metrics)
+    finally:
+        ray.shutdown()

@@ -259,6 +259,10 @@ def _run(
                 num_samples=1,
                 trial_name_creator=_member_name,
                 trial_dirname_creator=_member_name,
+                # A copied member restarts in its own process, not a new one (which imports
+                # torch and SB3 again): measured, a test-sized population's run took 27 s
+                # without this and 9.5 s with it.
+                reuse_actors=True,
             ),
             run_config=tune.RunConfig(
                 name="population",
