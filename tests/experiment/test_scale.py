@@ -1,5 +1,6 @@
 """The Ray and Slurm executors, for real: a local Ray cluster and submitit's local executor run
-two of the smoke matrix's cells, one of them failing, and a rerun completes it."""
+a matrix of two cells, one of them failing, and a rerun completes it; Ray runs a batch of two
+robotic seeds."""
 
 from __future__ import annotations
 
@@ -15,14 +16,22 @@ from forgetting_bench.config import to_dict
 from forgetting_bench.experiment.matrix import load_matrix
 from forgetting_bench.runs.rundir import CELLS, RunDirectory
 
-METHODS = ("finetune", "l2")
-SMOKE = [c for c in load_matrix("main")[0].cells("smoke") if c.method in METHODS]
+SMOKE = [c for c in load_matrix("main")[0].cells("smoke") if c.method == "finetune"]
+
+# Two AppleRetrieval cells of well under a second: the executors' behaviour does not depend on
+# the testbed (a robotic cell on Ray is the seed-batch test's).
+TWO_CELLS = """
+[[experiment]]
+testbed = "apple"
+methods = ["finetune"]
+seeds = 2
+params = { pretrain_episodes = 20, finetune_episodes = 40, eval_every = 20, M = 5 }
+"""
 
 
-def _run(out: Path, *options: str, env: dict) -> subprocess.CompletedProcess:
-    argv = [sys.executable, "-m", "forgetting_bench.cli", "run", "main:smoke", "--out", str(out),
-            "--methods", ",".join(METHODS), "--workers", "2", "--no-progress",
-            *options]  # fmt: skip
+def _run(matrix: Path, out: Path, *options: str, env: dict) -> subprocess.CompletedProcess:
+    argv = [sys.executable, "-m", "forgetting_bench.cli", "run", str(matrix), "--out", str(out),
+            "--workers", "2", "--no-progress", *options]  # fmt: skip
     return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=900)
 
 
@@ -30,33 +39,38 @@ def _run(out: Path, *options: str, env: dict) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(
     "options", [("--executor", "ray"), ("--executor", "slurm", "--slurm-cluster", "local")]
 )
-def test_the_smoke_matrix_completes_failure_isolated_and_resumes(
+def test_a_matrix_completes_failure_isolated_and_resumes(
     tmp_path: Path, options: tuple[str, ...]
 ) -> None:
     env = dict(os.environ)  # the session's pre-training cache
-    out = tmp_path / "out"
+    matrix, out = tmp_path / "two.toml", tmp_path / "out"
+    matrix.write_text(TWO_CELLS)
+    loaded, preset = load_matrix(str(matrix))
+    cells = loaded.cells(preset)
     # A real failure: the cell's directory cannot be created because a file is in the way.
     (out / CELLS).mkdir(parents=True)
-    blocked = SMOKE[1].run_id
+    blocked = cells[1].run_id
     (out / CELLS / blocked).write_text("not a directory")
 
-    first = _run(out, *options, env=env)
+    first = _run(matrix, out, *options, env=env)
     assert first.returncode == 1, first.stderr
-    assert f"{len(SMOKE) - 1} ran, 0 already complete, 1 failed" in first.stdout
+    assert "1 ran, 0 already complete, 1 failed" in first.stdout
     assert f"FAILED {blocked}" in first.stderr
-    assert all(RunDirectory(out, c.run_id).complete for c in SMOKE if c.run_id != blocked)
+    assert RunDirectory(out, cells[0].run_id).complete
 
     (out / CELLS / blocked).unlink()
-    second = _run(out, *options, env=env)
+    second = _run(matrix, out, *options, env=env)
     assert second.returncode == 0, second.stderr
-    assert f"1 ran, {len(SMOKE) - 1} already complete, 0 failed" in second.stdout
-    run = RunDirectory(out, blocked)
-    assert run.complete and run.metrics()["step"].tolist() == [0, 200, 400]
+    assert "1 ran, 1 already complete, 0 failed" in second.stdout
+    run, other = RunDirectory(out, blocked), RunDirectory(out, cells[0].run_id)
+    assert run.complete and run.metrics()["step"].tolist() == other.metrics()["step"].tolist()
 
 
 def test_slurm_without_sbatch_is_one_line_and_writes_nothing(tmp_path: Path) -> None:
     env = {**os.environ, "PATH": str(Path(sys.executable).parent)}  # no sbatch on it
-    done = _run(tmp_path / "out", "--executor", "slurm", env=env)
+    matrix = tmp_path / "two.toml"
+    matrix.write_text(TWO_CELLS)
+    done = _run(matrix, tmp_path / "out", "--executor", "slurm", env=env)
     assert done.returncode == 2
     assert done.stderr.count("\n") == 1 and "sbatch not found" in done.stderr
     assert not (tmp_path / "out").exists()

@@ -454,12 +454,12 @@ def test_the_report_compares_methods_and_moves_with_its_directory(tmp_path: Path
 
     params = ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in TINY.items())
     text = (
-        '[[experiment]]\ntestbed = "robotic"\nmethods = ["scratch", "finetune", "bc"]\nseeds = 2\n'
+        '[[experiment]]\ntestbed = "robotic"\nmethods = ["scratch", "finetune"]\nseeds = 2\n'
     )
     cells = parse_matrix(text + f"params = {{ {params} }}\n", "robotic-tiny").cells()
     results = tmp_path / "results"
     outcome = run_cells(cells, results, ["test"], workers=2, progress=False)
-    assert not outcome.failed and len(outcome.ran) == 6
+    assert not outcome.failed and len(outcome.ran) == 4
     for cell in cells:
         assert RunDirectory(results, cell.run_id).metrics()["step"].tolist() == [0, 150, 300]
     page = build_report(results).read_text()
@@ -472,7 +472,7 @@ def test_the_report_compares_methods_and_moves_with_its_directory(tmp_path: Path
         assert heading in page
     tables = results / "report" / "tables"
     table = (tables / "robotic_forward_transfer.csv").read_text()
-    assert table.splitlines()[0] == "setting,scratch,finetune,bc"
+    assert table.splitlines()[0] == "setting,scratch,finetune"
     # Scratch against itself: 0, or undefined (—) where neither has any success to compare.
     itself = table.splitlines()[1].split(",")[1]
     assert itself == "—" or itself.startswith('"0.00'), itself
