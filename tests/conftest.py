@@ -10,6 +10,7 @@ import forgetting_bench  # noqa: F401
 # isort: split
 import collections
 import os
+import re
 import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -168,6 +169,19 @@ def session_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("FORGETTING_BENCH_CACHE", str(path))
         yield path
+
+
+@pytest.fixture(scope="session")
+def documented_log_keys() -> Callable[[str], bool]:
+    """``documented(key)``: whether an SB3 log key is in the table of docs/run-directory.md
+    (``reg/<name>`` there matches ``reg/`` and anything after it)."""
+    text = (Path(__file__).parents[1] / "docs" / "run-directory.md").read_text()
+    table = text.split('<a id="sb3-log"></a>')[1].split("\n\n`progress.json`")[0]
+    keys = [
+        k for row in re.findall(r"^\| (.+?) \|", table, re.M) for k in re.findall("`([^`]+)`", row)
+    ]
+    patterns = [re.compile(".+".join(map(re.escape, re.split(r"<[^>]+>", k)))) for k in keys]
+    return lambda key: any(pattern.fullmatch(key) for pattern in patterns)
 
 
 @pytest.fixture

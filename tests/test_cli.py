@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import pandas as pd
@@ -241,10 +242,12 @@ def test_a_vpt_smoke_cell_runs_from_its_matrix_and_is_reported(
     capsys: pytest.CaptureFixture[str],
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
+    documented_log_keys: Callable[[str], bool],
 ) -> None:
     """The smoke preset's adapter-style VPT cell end to end from the CLI, with SAC and with
     PPO: VPT's foundation (the IDM's pseudo-labels of 3 episodes, 2 labelled), fine-tuning of
-    the last two layers with the KL in place of the entropy, and the report's page with it."""
+    the last two layers with the KL in place of the entropy, every key of its SB3 log in the
+    docs' table, and the report's page with it."""
     monkeypatch.setenv("FORGETTING_BENCH_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "out"
     argv = ["run", f"{matrix}:smoke", "--out", str(out), "--methods", "vpt-kl-last",
@@ -261,6 +264,8 @@ def test_a_vpt_smoke_cell_runs_from_its_matrix_and_is_reported(
     scalars = _tensorboard_steps(cell)
     assert scalars["eval/success"] == [int(row.split(",")[0]) for row in metrics[1:]]
     assert any(tag.startswith("train/") for tag in scalars)
+    keys = set(pd.read_csv(cell / "sb3" / "progress.csv")["key"])
+    assert all(map(documented_log_keys, keys)), keys
     code, _, _ = run(capsys, "report", str(out), "--out", str(tmp_path / "report"))
     assert code == 0 and "| vpt-kl-last" in (tmp_path / "report" / "report.md").read_text()
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,6 @@ PARAMS = {
     "steps": 300,
     "eval_every": 100,
 }  # killed once the checkpoint at 200 is written, before the run ends at 300
-PPO = {"agent": "ppo", "pretrain": "bc", "steps": 384, "eval_every": 128, "n_steps": 64}  # BC only
 
 
 def _matrix(path: Path, params: dict, method: str) -> Path:
@@ -51,12 +50,14 @@ def _checkpoint_steps(out: Path) -> list[int]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("agent", "method"), [("sac", "em"), ("ppo", "bc")])  # each state once
 def test_a_killed_run_resumes_from_its_checkpoint_and_equals_an_uninterrupted_one(
-    tmp_path: Path, agent: str, method: str
+    tmp_path: Path, documented_log_keys: Callable[[str], bool]
 ) -> None:
+    """SAC with episodic memory (its buffer, the regulariser's state, the generators), killed
+    with SIGKILL past its checkpoint at 200. Each agent's and method's state resumed in process:
+    test_robotic_run's resume tests (PPO's every regulariser among them)."""
     env = dict(os.environ)  # the session's pre-training cache
-    params = {**PARAMS, **(PPO if agent == "ppo" else {})}
+    params, method = PARAMS, "em"
     matrix = _matrix(tmp_path / "m.toml", params, method)
     reference = tmp_path / "reference"
     proc = _run(matrix, reference, env)
@@ -94,19 +95,8 @@ def test_a_killed_run_resumes_from_its_checkpoint_and_equals_an_uninterrupted_on
     success = log[log["key"] == "eval/success"]
     assert success["step"].tolist() == list(range(0, params["steps"] + 1, params["eval_every"]))
     assert not log.duplicated(["step", "key"]).any()
-    # Every logged key is defined in the docs' table; eval/ keys are the metrics' columns.
-    documented = _documented_log_keys()
-    for key in log["key"].unique():
-        assert any(pattern.fullmatch(key) for pattern in documented), key
+    # Every logged key is defined in the docs' table (PPO's: test_cli's VPT smoke cells); eval/
+    # keys are the metrics' columns.
+    assert all(map(documented_log_keys, log["key"].unique())), set(log["key"])
     evaluated = {k.removeprefix("eval/") for k in log["key"] if k.startswith("eval/")}
     assert evaluated == set(expected.metrics().columns) - {"step"}
-
-
-def _documented_log_keys() -> list[re.Pattern]:
-    text = (Path(__file__).parents[2] / "docs" / "run-directory.md").read_text()
-    table = text.split('<a id="sb3-log"></a>')[1].split("\n\n`progress.json`")[0]
-    keys = [
-        k for row in re.findall(r"^\| (.+?) \|", table, re.M) for k in re.findall("`([^`]+)`", row)
-    ]
-    # `reg/<name>` matches reg/ and anything after it.
-    return [re.compile(".+".join(map(re.escape, re.split(r"<[^>]+>", k)))) for k in keys]

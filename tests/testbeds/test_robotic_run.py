@@ -453,9 +453,7 @@ def test_the_report_compares_methods_and_moves_with_its_directory(tmp_path: Path
     from forgetting_bench.runs.rundir import record_matrix
 
     params = ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in TINY.items())
-    text = (
-        '[[experiment]]\ntestbed = "robotic"\nmethods = ["scratch", "finetune"]\nseeds = 2\n'
-    )
+    text = '[[experiment]]\ntestbed = "robotic"\nmethods = ["scratch", "finetune"]\nseeds = 2\n'
     cells = parse_matrix(text + f"params = {{ {params} }}\n", "robotic-tiny").cells()
     results = tmp_path / "results"
     outcome = run_cells(cells, results, ["test"], workers=2, progress=False)
