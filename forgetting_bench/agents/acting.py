@@ -18,10 +18,10 @@ def acting(model: BaseAlgorithm) -> Iterator[Act]:
     evaluation mode once for the block instead of at every step.
 
     SB3's ``predict`` begins with ``policy.set_training_mode(False)``, which walks every module
-    of the policy (``nn.Module.train``): measured, 1.2 s of a 7.5 s robotic smoke cell, where
-    evaluation episodes take 3,600 steps one observation at a time. In the block the policy's
-    own switch does nothing, so anything else that would switch it must run outside the block;
-    the actions are ``predict``'s own, bit for bit.
+    of the policy (``nn.Module.train``). Measured on one evaluation of a robotic smoke cell
+    (six episodes, one observation at a time): 1.87 s with the switch at every step, 1.56 s with
+    it once. In the block the policy's own switch does nothing, so anything else that would
+    switch it must run outside the block; the actions are ``predict``'s own, bit for bit.
     """
     policy = model.policy
     policy.set_training_mode(False)
