@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
 from forgetting_bench.agents.rnd import RNDPPO
@@ -174,3 +175,52 @@ def test_a_run_probes_both_rooms_and_resumes_to_the_same_numbers(
     assert not retained & {o.tobytes() for o in states["probe_observations"]}
     model = RNDPPO.load(config.pretrain(0) / "model.zip", device="cpu")
     assert model.gamma == 0.999 and model.int_gamma == 0.99 and model.batch_size == 32
+
+
+def _pretraining_script():
+    """``analysis/montezuma_pretraining.py`` as a module (it is a script, not in the package)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "analysis" / "montezuma_pretraining.py"
+    spec = importlib.util.spec_from_file_location("montezuma_pretraining", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_the_pretraining_curve_resumes_and_extends_to_the_uninterrupted_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The curve's script checkpoints each seed at every probe point: a curve run to 128 steps
+    and rerun to 256 learns only the last 128 and has the rows, and ends with the weights, of one
+    run to 256 at once; a rerun with another interval is refused in one line."""
+    script, config = _pretraining_script(), MontezumaConfig(**TINY)
+    family = type(script.RND_FAMILY)
+    learn, learnt = family.learn, []
+
+    def counted(self, model, steps, *args, **kwargs):
+        learnt.append(steps)
+        return learn(self, model, steps, *args, **kwargs)
+
+    monkeypatch.setattr(family, "learn", counted)
+    whole, extended = tmp_path / "whole", tmp_path / "extended"
+    script.main(["--steps", "256", "--every", "128", "--out", str(whole)], config)
+    script.main(["--steps", "128", "--every", "128", "--out", str(extended)], config)
+    assert list(pd.read_csv(extended / "pretraining.csv")["step"]) == [0, 128]
+    learnt.clear()
+    script.main(["--steps", "256", "--every", "128", "--out", str(extended)], config)
+    assert learnt == [128]
+    pd.testing.assert_frame_equal(
+        pd.read_csv(extended / "pretraining.csv"), pd.read_csv(whole / "pretraining.csv")
+    )
+    weights = [
+        RNDPPO.load(
+            out / "checkpoints" / "seed0" / "256" / "model.zip", device="cpu"
+        ).policy.state_dict()
+        for out in (whole, extended)
+    ]
+    assert weights[0].keys() == weights[1].keys()
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    with pytest.raises(SystemExit, match=r"other settings \(every: \[128\] there, \[64\] asked\)"):
+        script.main(["--steps", "256", "--every", "64", "--out", str(extended)], config)
