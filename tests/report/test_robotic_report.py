@@ -394,3 +394,29 @@ def test_ablations_of_several_parameters_are_labelled_by_what_differs_from_the_d
         "bc", "bc (memory_size=100)", "bc (memory_size=1000)", "bc (coef=0.5)",
         "bc (coef=0.5, memory_size=100)",
     }  # fmt: skip
+
+
+def test_cells_differing_only_in_what_their_pretraining_does_not_read_are_one_setting(
+    tmp_path: Path,
+) -> None:
+    # Cells run before VPT's early stopping lack its two parameters; a bc+critic cell does not
+    # read them, so the old and the new are one setting. A VPT foundation reads them.
+    for method, seed in (("scratch", 0), ("scratch", 1), ("finetune", 0), ("finetune", 1)):
+        old = robotic_config(method, seed, pretrain="bc+critic", **SMOKE)
+        for key in ("pretrain_patience", "pretrain_max_epochs"):
+            del old["params"][key]
+        _write(tmp_path, f"robotic-{method}-s{seed}-old", old, LEVEL[method])
+    for seed in (0, 1):
+        new = robotic_config("bc", seed, pretrain="bc+critic", **SMOKE)
+        _write(tmp_path, f"robotic-bc-s{seed}", new, LEVEL["bc"])
+    (setting,) = find_settings(load_results(tmp_path))
+    assert setting.name == "hammer-push-wall" and setting.labels == ("scratch", "finetune", "bc")
+
+    for patience in (20, 5):
+        vpt = robotic_config("finetune", 0, pretrain="vpt", pretrain_patience=patience, **SMOKE)
+        _write(tmp_path, f"robotic-vpt-patience{patience}", vpt, LEVEL["finetune"])
+    names = {s.name for s in find_settings(load_results(tmp_path))}
+    vpt = "pretrain_labelled_episodes=10, pretrain_idm_window=2, pretrain_patience={}, "
+    assert names == {"pretrain=bc+critic"} | {
+        f"pretrain=vpt, {vpt.format(p)}pretrain_max_epochs=1000" for p in (20, 5)
+    }

@@ -45,7 +45,7 @@ from forgetting_bench.metrics.transfer import auc, forward_transfer
 from forgetting_bench.report.results import Results
 from forgetting_bench.report.tables import interval_row, nan_row
 from forgetting_bench.runs.rundir import CONFIG, RunDirectory
-from forgetting_bench.testbeds.robotic.run import SCRATCH_IGNORES
+from forgetting_bench.testbeds.robotic.run import SCRATCH_IGNORES, setting_params
 from forgetting_bench.testbeds.robotic.sequences import TaskSequence, load_sequence
 
 WHOLE_SEQUENCE = {
@@ -182,17 +182,17 @@ def _varying(records: list[dict[str, Any]]) -> list[str]:
 
 def find_settings(results: Results) -> list[Setting]:
     """The settings of the complete robotic runs, each paired with its reference (runs whose
-    sequence cannot be read are left out: :func:`read_sequences` says which)."""
+    sequence cannot be read are left out: :func:`read_sequences` says which). Runs are one
+    setting when their parameters differ only in those that do not apply to them
+    (:func:`~.run.setting_params`)."""
     sequences = read_sequences(results).of
     runs = results.of("robotic")
     groups: dict[str, list[str]] = {}
+    params = {run_id: setting_params(results.configs[run_id]["params"]) for run_id in sequences}
     for run_id in sequences:
-        params = results.configs[run_id]["params"]
-        key = json.dumps([params, _sequence_key(sequences[run_id])], sort_keys=True)
+        key = json.dumps([params[run_id], _sequence_key(sequences[run_id])], sort_keys=True)
         groups.setdefault(key, []).append(run_id)
-    members = [
-        (results.configs[ids[0]]["params"], sequences[ids[0]], ids) for ids in groups.values()
-    ]
+    members = [(params[ids[0]], sequences[ids[0]], ids) for ids in groups.values()]
     described = [dict(params) for params, _, _ in members]
     for shown, (_, sequence, _) in zip(described, members, strict=True):
         if len({_sequence_key(q) for _, q, _ in members if q.name == sequence.name}) > 1:
@@ -200,7 +200,7 @@ def find_settings(results: Results) -> list[Setting]:
     varying = _varying(described)
     settings = []
     for shown, (params, sequence, ids) in zip(described, members, strict=True):
-        label = ", ".join(f"{k}={shown.get(k)}" for k in varying) or sequence.name
+        label = ", ".join(f"{k}={shown[k]}" for k in varying if k in shown) or sequence.name
         labelled, labels = _labelled(runs[runs["run_id"].isin(ids)], results)
         settings.append(Setting(label, labelled, sequence, params, labels))
     settings.sort(key=lambda s: _sort_key([s.params.get(k) for k in varying]))

@@ -92,6 +92,22 @@ SCRATCH_IGNORES = frozenset({
 from a scratch run only in these has that run as its forward-transfer reference (pre-training
 still chooses the probe states of a scratch run, not what it learns)."""
 
+VPT_ONLY = frozenset({
+    "pretrain_labelled_episodes", "pretrain_idm_window", "pretrain_patience",
+    "pretrain_max_epochs",
+})  # fmt: skip
+"""The pre-training parameters only VPT's foundations (``pretrain = "vpt*"``) read."""
+
+
+def setting_params(params: dict[str, Any]) -> dict[str, Any]:
+    """``params`` as far as they decide what a cell computes: without :data:`VPT_ONLY` unless
+    it pre-trains a VPT foundation. So cells pre-trained otherwise are one setting whatever
+    those are, and whether or not they recorded them (``pretrain_patience`` and
+    ``pretrain_max_epochs`` came with VPT's early stopping: cells run before it lack them)."""
+    if str(params.get("pretrain", "")).startswith("vpt"):
+        return dict(params)
+    return {k: v for k, v in params.items() if k not in VPT_ONLY}
+
 
 @dataclass(frozen=True)
 class RoboticConfig:
