@@ -26,6 +26,8 @@ log-likelihoods, KL and CKA, whose states changed with ``3ba07fd``."""
 
 def _by_seed(results: Results, method: str) -> dict[int, str]:
     runs = results.of("robotic")
+    if not len(runs):
+        return {}
     runs = runs[runs["method"] == method]
     return dict(zip(runs["seed"], runs["run_id"], strict=True))
 
