@@ -416,7 +416,5 @@ def test_cells_differing_only_in_what_their_pretraining_does_not_read_are_one_se
         vpt = robotic_config("finetune", 0, pretrain="vpt", pretrain_patience=patience, **SMOKE)
         _write(tmp_path, f"robotic-vpt-patience{patience}", vpt, LEVEL["finetune"])
     names = {s.name for s in find_settings(load_results(tmp_path))}
-    vpt = "pretrain_labelled_episodes=10, pretrain_idm_window=2, pretrain_patience={}, "
-    assert names == {"pretrain=bc+critic"} | {
-        f"pretrain=vpt, {vpt.format(p)}pretrain_max_epochs=1000" for p in (20, 5)
-    }
+    assert names == {"pretrain=bc+critic", "pretrain=vpt, pretrain_patience=20",
+                     "pretrain=vpt, pretrain_patience=5"}  # fmt: skip

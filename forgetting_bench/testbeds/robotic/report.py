@@ -174,10 +174,14 @@ def _sort_key(values: list[Any]) -> list[tuple[int, Any]]:
     return [(0, v) if isinstance(v, int | float) else (1, str(v)) for v in values]
 
 
-def _varying(records: list[dict[str, Any]]) -> list[str]:
-    """The keys, in order of appearance, whose values are not the same in every record."""
+def _varying(records: list[dict[str, Any]], present: bool = False) -> list[str]:
+    """The keys, in order of appearance, whose values are not the same in every record (with
+    ``present``: in every record that has the key)."""
     keys = dict.fromkeys(k for record in records for k in record)
-    return [k for k in keys if len({json.dumps(r.get(k)) for r in records}) > 1]
+    return [
+        k for k in keys
+        if len({json.dumps(r.get(k)) for r in records if not present or k in r}) > 1
+    ]  # fmt: skip
 
 
 def find_settings(results: Results) -> list[Setting]:
@@ -197,7 +201,12 @@ def find_settings(results: Results) -> list[Setting]:
     for shown, (_, sequence, _) in zip(described, members, strict=True):
         if len({_sequence_key(q) for _, q, _ in members if q.name == sequence.name}) > 1:
             shown["sequence"] = f"{sequence.name} (version {sequence.version})"
-    varying = _varying(described)
+    # Named by the parameters whose values differ where they apply (VPT's among VPT's cells),
+    # or, where that names two settings alike, by every one that differs.
+    varying = _varying(described, present=True)
+    named = [", ".join(f"{k}={s[k]}" for k in varying if k in s) for s in described]
+    if len(set(named)) < len(named):
+        varying = _varying(described)
     settings = []
     for shown, (params, sequence, ids) in zip(described, members, strict=True):
         label = ", ".join(f"{k}={shown[k]}" for k in varying if k in shown) or sequence.name
