@@ -3,6 +3,7 @@ and its cells end to end at tiny budgets."""
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import gymnasium as gym
@@ -179,8 +180,6 @@ def test_a_run_probes_both_rooms_and_resumes_to_the_same_numbers(
 
 def _pretraining_script():
     """``analysis/montezuma_pretraining.py`` as a module (it is a script, not in the package)."""
-    import importlib.util
-
     path = Path(__file__).resolve().parents[2] / "analysis" / "montezuma_pretraining.py"
     spec = importlib.util.spec_from_file_location("montezuma_pretraining", path)
     module = importlib.util.module_from_spec(spec)

@@ -184,6 +184,11 @@ def _varying(records: list[dict[str, Any]], present: bool = False) -> list[str]:
     ]  # fmt: skip
 
 
+def _names(described: list[dict[str, Any]], varying: list[str]) -> list[str]:
+    """Each record's ``k=v`` of the ``varying`` keys it has."""
+    return [", ".join(f"{k}={s[k]}" for k in varying if k in s) for s in described]
+
+
 def find_settings(results: Results) -> list[Setting]:
     """The settings of the complete robotic runs, each paired with its reference (runs whose
     sequence cannot be read are left out: :func:`read_sequences` says which). Runs are one
@@ -204,12 +209,13 @@ def find_settings(results: Results) -> list[Setting]:
     # Named by the parameters whose values differ where they apply (VPT's among VPT's cells),
     # or, where that names two settings alike, by every one that differs.
     varying = _varying(described, present=True)
-    named = [", ".join(f"{k}={s[k]}" for k in varying if k in s) for s in described]
-    if len(set(named)) < len(named):
+    names = _names(described, varying)
+    if len(set(names)) < len(names):
         varying = _varying(described)
+        names = _names(described, varying)
     settings = []
-    for shown, (params, sequence, ids) in zip(described, members, strict=True):
-        label = ", ".join(f"{k}={shown[k]}" for k in varying if k in shown) or sequence.name
+    for name, (params, sequence, ids) in zip(names, members, strict=True):
+        label = name or sequence.name
         labelled, labels = _labelled(runs[runs["run_id"].isin(ids)], results)
         settings.append(Setting(label, labelled, sequence, params, labels))
     settings.sort(key=lambda s: _sort_key([s.params.get(k) for k in varying]))
